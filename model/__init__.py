@@ -1,0 +1,1 @@
+"""PLAN-S model core: style-conditioned cost-map decoder and its two planner couplings."""

@@ -1,0 +1,1 @@
+"""The PLAN-S inference service: ONNX Runtime engines behind FastAPI. Never imports torch."""

@@ -1,0 +1,81 @@
+"""Every graph at batch 1 and 3: the contract's shapes and dtypes; gradients reach every parameter."""
+import dataclasses
+
+import pytest
+import torch
+
+from model.config import ResWorldConfig, WoteConfig
+from model.examples import example_inputs
+from model.fusion import anchor_cost, fuse_rewards
+from model.scorer import AnchorScorer, PlanS
+
+WOTE = WoteConfig(grid_h=16, grid_w=16, bev_channels=8, num_anchors=12, semantic_h=32, semantic_w=16)
+RESWORLD = ResWorldConfig(grid_h=20, grid_w=20, bev_channels=8, query_dim=16, prior_grid=10, prior_heads=2,
+                          deform_heads=4, deform_points=2, refine_layers=2, ffn_hidden=32)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("source", ["learned", "rule", "residual"])
+def test_anchor_scorer_shapes(batch, source):
+    out = PlanS(WOTE).graphs[source](**example_inputs(WOTE, source, batch=batch, anchors=5))
+    assert out.cost_logits.shape == out.cost_map.shape == (batch, 4, 16, 16)
+    assert out.anchor_cost.shape == out.fused_scores.shape == (batch, 5)
+    assert out.best_anchor.shape == (batch,) and out.best_anchor.dtype == torch.int64
+    assert torch.equal(out.best_anchor, out.fused_scores.argmax(dim=1))
+    assert torch.allclose(out.cost_map, torch.sigmoid(out.cost_logits))
+
+
+def test_anchor_scorer_composes_the_fusion_functions():
+    kw = example_inputs(WOTE, "learned", batch=2, anchors=6)
+    kw["lam"] = torch.tensor([0.5, 2.0])
+    out = AnchorScorer(WOTE, "learned")(**kw)
+    assert torch.allclose(out.anchor_cost, anchor_cost(out.cost_logits, kw["anchors"], WOTE))
+    assert torch.allclose(out.fused_scores, fuse_rewards(kw["scores"], out.anchor_cost, kw["lam"]))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_regression_coupler_and_style_shapes(batch):
+    model = PlanS(RESWORLD)
+    out = model.graphs["coupler"](**example_inputs(RESWORLD, "coupler", batch=batch))
+    assert out.cost_logits.shape == out.cost_map.shape == (batch, 4, 20, 20)
+    assert out.prior_queries.shape == (batch, RESWORLD.horizon, RESWORLD.query_dim)
+    assert out.waypoints.shape == (batch, RESWORLD.horizon, 2)
+    assert model.graphs["style"](**example_inputs(RESWORLD, "style", batch=batch)).shape == (batch, 64)
+    assert PlanS(WOTE).graphs["style"](**example_inputs(WOTE, "style", batch=batch)).shape == (batch, 2)
+
+
+def test_unknown_cost_source_is_refused():
+    with pytest.raises(ValueError, match="unknown cost source"):
+        AnchorScorer(WOTE, "oracle")
+
+
+@pytest.mark.parametrize("cfg", [WOTE, RESWORLD], ids=["wote", "resworld"])
+def test_gradients_reach_every_trainable_parameter(cfg):
+    """Perturb the identity start (its zero last FiLM layers block first-layer gradients on step one by design)."""
+    torch.manual_seed(0)
+    model = PlanS(cfg)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    loss = 0.0
+    for name, graph in model.graphs.items():
+        if name == "style":
+            continue
+        kw = example_inputs(cfg, name, batch=2, anchors=4)
+        if name == "coupler":
+            kw["style"] = model.graphs["style"](example_inputs(cfg, "style", batch=2)["history"])
+            out = graph(**kw)
+            loss = loss + out.cost_logits.mean() + out.waypoints.pow(2).mean()
+        else:
+            loss = loss + graph(**kw).fused_scores.logsumexp(dim=1).mean()
+    loss.backward()
+    silent = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().max() == 0]
+    assert silent == []
+
+
+def test_ablation_switches_remove_the_interfaces():
+    plain = PlanS(dataclasses.replace(RESWORLD, use_prior=False, use_gate=False))
+    names = [n for n, _ in plain.named_parameters()]
+    assert not any(".prior." in n or "gate_logit" in n for n in names)
+    full = [n for n, _ in PlanS(RESWORLD).named_parameters()]
+    assert any(".prior." in n for n in full) and any("gate_logit" in n for n in full)

@@ -1,0 +1,64 @@
+# syntax=docker/dockerfile:1
+# The PLAN-S inference service: the shipped weights exported to ONNX at build time, served by
+# `plans-serve` on ONNX Runtime. deploy/README.md has the commands; in short:
+#   GPU (CUDA 13, cuDNN 9):  docker build -t plans .
+#   CPU only:                docker build -t plans:cpu --build-arg BASE_IMAGE=ubuntu:24.04 \
+#                                --build-arg PROVIDERS=CPUExecutionProvider .
+ARG BASE_IMAGE=nvidia/cuda:13.0.2-cudnn-runtime-ubuntu24.04
+
+# ---- python: Ubuntu's Python 3.12 in a virtual environment, the base of both stages below
+FROM ${BASE_IMAGE} AS python
+ENV DEBIAN_FRONTEND=noninteractive \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    VIRTUAL_ENV=/opt/venv \
+    PATH=/opt/venv/bin:$PATH
+# Ubuntu's archive keeps only the newest build of each package, so a pinned apt version breaks
+# the build at the next security update; the base image tag fixes the release instead.
+# hadolint ignore=DL3008
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
+    && rm -rf /var/lib/apt/lists/* \
+    && python3 -m venv "$VIRTUAL_ENV"
+
+# ---- export: torch (its CPU build; no GPU is needed to export) writes models/<preset>/<graph>.onnx
+FROM python AS export
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY deploy/runtime_requirements.py deploy/
+RUN python3 deploy/runtime_requirements.py pyproject.toml torch > torch.txt \
+    && pip install --index-url "$TORCH_INDEX" -r torch.txt
+COPY model/ model/
+COPY export/ export/
+COPY service/ service/
+COPY bench/ bench/
+RUN pip install .
+COPY weights/ weights/
+RUN plans-export --weights-dir weights --out models
+
+# ---- runtime: the service and its pinned dependencies, no torch
+FROM python AS runtime
+ARG PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider
+WORKDIR /opt/plans
+COPY pyproject.toml README.md /tmp/src/
+COPY deploy/runtime_requirements.py /tmp/src/deploy/
+RUN python3 /tmp/src/deploy/runtime_requirements.py /tmp/src/pyproject.toml > /tmp/src/requirements.txt \
+    && pip install -r /tmp/src/requirements.txt
+COPY service/ /tmp/src/service/
+RUN pip install --no-deps /tmp/src && rm -rf /tmp/src \
+    && useradd --system --uid 10001 --user-group --no-create-home --shell /usr/sbin/nologin plans
+COPY --from=export /src/models/ /opt/plans/models/
+ENV PLANS_MODEL_DIR=/opt/plans/models \
+    PLANS_MODELS=wote,resworld \
+    PLANS_PROVIDERS=${PROVIDERS}
+USER 10001:10001
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=5s --start-period=120s --retries=3 \
+    CMD ["python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v2/health/ready', timeout=4)"]
+# uvicorn finishes the requests in flight on SIGTERM, then exits 0
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["plans-serve"]
+CMD ["--host", "0.0.0.0", "--port", "8000"]

@@ -12,7 +12,9 @@ $(VENV): pyproject.toml
 	touch $(VENV)
 
 run: $(VENV)
-	$(BIN)/plans
+	@if ls weights/*.safetensors >/dev/null 2>&1; then $(BIN)/python -m export.cli --weights-dir weights --out models --if-stale; fi
+	@test -f models/wote/learned.onnx -a -f models/resworld/coupler.onnx || { echo "make run: no exported graphs in models/ (and no weights/<preset>.safetensors to export)"; exit 1; }
+	$(BIN)/plans-serve --host 127.0.0.1 --port 8000 --models wote,resworld --model-dir models
 
 test: $(VENV)
 	$(BIN)/pytest -q -m "not slow"

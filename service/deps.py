@@ -1,0 +1,50 @@
+"""FastAPI dependencies as typed aliases, and the HTTP helpers every router shares."""
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.responses import JSONResponse
+
+from service.errors import ApiError
+from service.runtime import Runtime
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def require_token(request: Request, runtime: RuntimeDep) -> None:
+    """401 unless `Authorization: Bearer <api_token>` matches (constant-time); no-op without a token."""
+    token = runtime.settings.api_token
+    if token is None:
+        return
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.get_secret_value().encode()):
+        raise ApiError(401, "Authorization: missing or wrong bearer token", {"WWW-Authenticate": "Bearer"})
+
+
+Authorized = [Depends(require_token)]  # router-level: every inference route checks the token
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The raw body, refused with 413 as soon as it is known to exceed `limit` bytes (before decoding)."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise ApiError(413, f"body: {declared} bytes, over max_body_bytes={limit}")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise ApiError(413, f"body: over max_body_bytes={limit}")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def error_response(exc: ApiError) -> JSONResponse:
+    """Every error, whatever the request's type: JSON `{"error": "..."}` with its status and headers."""
+    return JSONResponse({"error": exc.message}, status_code=exc.status, headers=exc.headers)

@@ -1,0 +1,139 @@
+"""The KServe V2 / Open Inference Protocol codec with the binary tensor data extension (no FastAPI here).
+
+A request body is a JSON header, optionally followed by the inputs' raw bytes; the header's length then
+comes in `Inference-Header-Content-Length`. Responses are built the same way, so `tritonclient.http`
+reads them unchanged.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from service import codec
+from service.engine import TensorSpec
+from service.errors import bad_request, unprocessable
+
+V2_TO_NUMPY = {"FP32": "float32", "FP16": "float16", "UINT8": "uint8", "INT64": "int64"}
+NUMPY_TO_V2 = {v: k for k, v in V2_TO_NUMPY.items()}
+RESERVED = ("sequence_id", "sequence_start", "sequence_end", "priority", "timeout", "headers", "binary_data_output")
+HEADER_LENGTH = "Inference-Header-Content-Length"
+
+
+@dataclass(frozen=True)
+class InferRequest:
+    """A parsed V2 infer request: arrays, model parameters, which outputs in which form."""
+
+    id: str | None
+    arrays: dict[str, np.ndarray]
+    parameters: dict[str, Any]
+    outputs: dict[str, bool] | None  # name -> binary, None: all default outputs
+    binary_default: bool
+
+
+def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], memoryview]:
+    """Split the JSON header from the binary tail."""
+    if header_length is None:
+        split = len(body)
+    elif not header_length.isdigit() or int(header_length) > len(body):
+        raise bad_request(f"{HEADER_LENGTH}: {header_length!r} is not a length within the {len(body)}-byte body")
+    else:
+        split = int(header_length)
+    try:
+        header = json.loads(body[:split])
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise bad_request(f"body: the inference header is not valid JSON ({exc})") from None
+    if not isinstance(header, dict):
+        raise bad_request("body: the inference header must be a JSON object")
+    return header, memoryview(body)[split:]
+
+
+def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: int) -> tuple[str, np.ndarray, int]:
+    """One input of the header -> (name, array, new offset into the binary tail)."""
+    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+        raise bad_request(f"inputs[{index}]: expected an object with name, shape, datatype")
+    name = spec["name"]
+    field = f"inputs.{name}"
+    datatype = spec.get("datatype")
+    if datatype not in V2_TO_NUMPY:
+        raise unprocessable(f"{field}.datatype: expected one of {', '.join(V2_TO_NUMPY)}, got {datatype!r}")
+    dtype, shape, nbytes = codec.checked_nbytes(field, V2_TO_NUMPY[datatype], spec.get("shape"), max_bytes)
+    params = spec.get("parameters") or {}
+    if not isinstance(params, dict):
+        raise bad_request(f"{field}.parameters: expected an object")
+    if "shared_memory_region" in params:
+        raise bad_request(f"{field}.parameters.shared_memory_region: shared memory is not enabled on this server")
+    if "binary_data_size" in params:
+        size = params["binary_data_size"]
+        if not isinstance(size, int) or isinstance(size, bool) or size < 0 or offset + size > len(tail):
+            raise bad_request(f"{field}.parameters.binary_data_size: {size!r} does not fit the {len(tail) - offset} binary bytes left")
+        return name, codec.array_from_buffer(field, dtype, shape, nbytes, tail[offset:offset + size]), offset + size
+    data = spec.get("data")
+    if not isinstance(data, list):
+        raise bad_request(f"{field}.data: expected a list of numbers or parameters.binary_data_size")
+    try:
+        flat = np.array(data, dtype=dtype).reshape(-1)
+    except (ValueError, TypeError, OverflowError):
+        raise unprocessable(f"{field}.data: not a list of {datatype} numbers") from None
+    if flat.size * dtype.itemsize != nbytes:
+        raise bad_request(f"{field}.data: {flat.size} values, but shape {list(shape)} needs {nbytes // dtype.itemsize}")
+    return name, flat.reshape(shape), offset
+
+
+def parse_infer(body: bytes, header_length: str | None, max_bytes: int) -> InferRequest:
+    """A V2 infer body (JSON header + binary tail) -> arrays and parameters, every size checked."""
+    header, tail = _header(body, header_length)
+    inputs = header.get("inputs")
+    if not isinstance(inputs, list) or not inputs:
+        raise bad_request("inputs: expected a non-empty list")
+    arrays, offset = {}, 0
+    for i, spec in enumerate(inputs):
+        name, array, offset = _input(i, spec, tail, offset, max_bytes)
+        if name in arrays:
+            raise bad_request(f"inputs.{name}: given twice")
+        arrays[name] = array
+    if offset != len(tail):
+        raise bad_request(f"body: {len(tail) - offset} binary bytes after the last input's binary_data_size")
+    parameters = header.get("parameters") or {}
+    if not isinstance(parameters, dict):
+        raise bad_request("parameters: expected an object")
+    binary_default = bool(parameters.get("binary_data_output", False))
+    model_params = {k: v for k, v in parameters.items() if k not in RESERVED and not k.startswith("triton_")}
+    return InferRequest(header.get("id"), arrays, model_params, _outputs(header.get("outputs"), binary_default), binary_default)
+
+
+def _outputs(outputs: object, binary_default: bool) -> dict[str, bool] | None:
+    """The requested outputs, each with whether it travels as binary."""
+    if outputs is None:
+        return None
+    if not isinstance(outputs, list) or not all(isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs):
+        raise bad_request("outputs: expected a list of objects with a name")
+    return {o["name"]: bool((o.get("parameters") or {}).get("binary_data", binary_default)) for o in outputs}
+
+
+def build_infer_response(model: str, request: InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float]) -> tuple[bytes, int | None]:
+    """The response body and its JSON header length (None when no output is binary)."""
+    binary = request.outputs or {}
+    header_outputs, tails = [], []
+    for name, array in arrays.items():
+        arr = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+        out: dict[str, Any] = {"name": name, "datatype": NUMPY_TO_V2[arr.dtype.name], "shape": list(arr.shape)}
+        if binary.get(name, request.binary_default):
+            data = arr.tobytes()
+            out["parameters"] = {"binary_data_size": len(data)}
+            tails.append(data)
+        else:
+            out["data"] = arr.reshape(-1).tolist()
+        header_outputs.append(out)
+    reply: dict[str, Any] = {"model_name": model, "model_version": "1", "outputs": header_outputs, "parameters": timing}
+    if request.id is not None:
+        reply["id"] = request.id
+    head = json.dumps(reply, separators=(",", ":")).encode()
+    return (head + b"".join(tails), len(head)) if tails else (head, None)
+
+
+def tensor_metadata(spec: TensorSpec) -> dict[str, Any]:
+    """A V2 metadata entry: name, datatype, shape with -1 for dynamic axes."""
+    return {"name": spec.name, "datatype": NUMPY_TO_V2[spec.dtype], "shape": [-1 if d is None else d for d in spec.shape]}

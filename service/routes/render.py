@@ -1,0 +1,32 @@
+"""`POST /v1/models/{model}/render`: the predict inputs in, a PNG of the cost map and trajectories out."""
+from __future__ import annotations
+
+import asyncio
+
+from fastapi import APIRouter, Request, Response
+
+from service import codec
+from service.deps import Authorized, RuntimeDep, read_body
+from service.render import render_png
+
+router = APIRouter(tags=["render"], dependencies=Authorized)
+
+
+@router.post("/v1/models/{model}/render", response_class=Response, responses={200: {"content": {"image/png": {}}}})
+async def render(model: str, request: Request, runtime: RuntimeDep) -> Response:
+    """Sample 0 of the request: four channel panels, anchors coloured by fused score (best in white) or the waypoints."""
+    with runtime.track(model) as outcome:
+        served = runtime.served(model)
+        fmt = codec.body_format(request.headers.get("content-type"))
+        inputs, parameters = codec.request_parts(codec.load_body(await read_body(request, runtime.settings.max_body_bytes), fmt))
+        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes)
+        scored = "anchors" in served.api.input_specs()
+        wanted = ("cost_map", "fused_scores", "best_anchor") if scored else ("cost_map", "waypoints")
+        _, answer = await runtime.infer(served, arrays, parameters, outcome, outputs=wanted)
+        out = answer.arrays
+        if scored:
+            trajectories, scores, best = arrays["anchors"][0, ..., :2], out["fused_scores"][0], int(out["best_anchor"][0])
+        else:
+            trajectories, scores, best = out["waypoints"][:1], None, 0
+        png = await asyncio.to_thread(render_png, out["cost_map"][0], trajectories, scores, best, served.api.config)
+        return Response(png, media_type="image/png", headers={"Server-Timing": outcome.server_timing()})

@@ -1,0 +1,31 @@
+"""`POST /v1/models/{model}/predict`: msgpack or JSON tensors in, the same (or Accept's) out."""
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+
+from service import codec
+from service.deps import Authorized, RuntimeDep, read_body
+
+router = APIRouter(tags=["v1"], dependencies=Authorized)
+
+
+@router.post("/v1/models/{model}/predict", response_class=Response)
+async def predict(model: str, request: Request, runtime: RuntimeDep) -> Response:
+    """Run the model on the body's `inputs` with its `parameters`."""
+    with runtime.track(model) as outcome:
+        served = runtime.served(model)
+        fmt = codec.body_format(request.headers.get("content-type"))
+        out_fmt = codec.response_format(request.headers.get("accept"), fmt)
+        body = codec.load_body(await read_body(request, runtime.settings.max_body_bytes), fmt)
+        inputs, parameters = codec.request_parts(body)
+        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes)
+        params, answer = await runtime.infer(served, arrays, parameters, outcome)
+        outputs = served.api.encode(answer.arrays, params)
+        batch = next(iter(answer.arrays.values())).shape[0]
+        reply = {
+            "model": model,
+            "outputs": {n: codec.encode_tensor(a, out_fmt) for n, a in outputs.items()},
+            "batch_size": batch,
+            "timing": outcome.timing(),
+        }
+        return Response(codec.dump_body(reply, out_fmt), media_type=out_fmt, headers={"Server-Timing": outcome.server_timing()})

@@ -1,0 +1,134 @@
+"""`plans-bench load`: the service under wrk on loopback, micro-batching on and off, closed loop (N
+concurrent connections) and open loop (a fixed arrival rate), each for a bounded time; against the
+in-process ONNX Runtime throughput of the same graph."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from bench import graphs, report, server, wire
+from bench.loadgen import Body, run_wrk
+from bench.timing import Budget, summarize, time_calls
+from service.engine import Engine
+
+OPEN_CONNECTIONS = 64  # enough outstanding requests that arrivals rarely wait for a free connection
+
+
+@dataclass
+class Options:
+    preset: str = "wote"
+    concurrency: tuple[int, ...] = (1, 4, 16, 64)
+    rate_fractions: tuple[float, ...] = (0.25, 0.5, 0.75, 0.9)  # open-loop rates, of the closed-loop peak (batching on)
+    duration_s: float = 10.0
+    transport: str = "msgpack"
+    request_batch: int = 1
+    batching: dict[str, int] = field(default_factory=lambda: {"on": 16, "off": 1})  # mode -> PLANS_MAX_BATCH_SIZE
+    ort_batch: int = 16
+    budget: Budget = field(default_factory=Budget)
+    service_env: dict[str, str] = field(default_factory=dict)
+    tiny: bool = False
+    out: Path = Path("bench/results")
+    command: tuple[str, ...] | None = None
+
+
+def ort_throughput(bm: graphs.BenchModel, batch: int, budget: Budget) -> dict:
+    """In-process ONNX Runtime samples/s at `batch` (median call)."""
+    engine, feeds = Engine(bm.onnx_path), graphs.feeds(bm, batch)
+    s = summarize(time_calls(lambda: engine.run(feeds), budget))
+    return {"batch": batch, **s, "samples_per_s": batch / (s["median_ms"] / 1e3)}
+
+
+def measure(srv: server.Server, url: str, body: Body, connections: int, duration_s: float, rate: float = 0.0) -> dict:
+    """One wrk run with the server's CPU seconds over it."""
+    cpu0 = srv.cpu_seconds()
+    r = run_wrk(url, body, connections, duration_s, rate)
+    return r | {"server_cpu_s": srv.cpu_seconds() - cpu0}
+
+
+def flat(mode: str, loop: str, connections: int, rate: float | None, r: dict, ort_sps: float) -> dict:
+    lat = r["latency_ms"]
+    return {"mode": mode, "loop": loop, "connections": connections, "offered_rps": rate, "rps": r["rps"], "samples_per_s": r["samples_per_s"],
+            "p50_ms": lat["p50"], "p95_ms": lat["p95"], "p99_ms": lat["p99"], "errors": r["errors"], "late": r["late"],
+            "requests": r["requests"], "client_cpu_s": r["client_cpu_s"], "server_cpu_s": r["server_cpu_s"],
+            "ratio_to_ort": r["samples_per_s"] / ort_sps}
+
+
+def run(opts: Options) -> dict:
+    bm = graphs.prepare(opts.preset, opts.tiny)
+    outputs = [n for n in Engine(bm.onnx_path, warmup=False).outputs if n not in wire.HIDDEN]
+    body = wire.BODIES[opts.transport](graphs.feeds(bm, opts.request_batch), outputs)
+    url_path = f"/v1/models/{opts.preset}/predict" if opts.transport != "v2" else f"/v2/models/{opts.preset}/infer"
+    ort = ort_throughput(bm, opts.ort_batch, opts.budget)
+    result = report.header(opts.command) | {"preset": opts.preset, "transport": opts.transport, "request_batch": opts.request_batch,
+                                            "request_bytes": len(body.data), "duration_s": opts.duration_s, "weights": bm.weights,
+                                            "ort_in_process": ort, "batching": opts.batching, "service_env": {**server.SERVICE_DEFAULTS, **opts.service_env}}
+    rows: list[dict] = []
+    rates: list[float] = []
+    total = len(opts.batching) * (len(opts.concurrency) + len(opts.rate_fractions))
+    with tqdm(total=total, desc="load", unit="run") as bar:
+        for mode, max_batch in opts.batching.items():
+            env = {**opts.service_env, "PLANS_MAX_BATCH_SIZE": str(max(max_batch, opts.request_batch))}
+            with server.service(bm.root, [opts.preset], opts.out / "logs" / f"load-{mode}.log", env) as srv:
+                url = srv.url + url_path
+                run_wrk(url, body, 4, 1.0)  # warm-up, discarded
+                for n in opts.concurrency:
+                    bar.set_postfix_str(f"batching {mode}, closed loop, {n} connections")
+                    rows.append(flat(mode, "closed", n, None, measure(srv, url, body, n, opts.duration_s), ort["samples_per_s"]))
+                    bar.update()
+                if not rates:  # the same offered rates for every mode: fractions of the first mode's closed-loop peak
+                    peak = max(r["rps"] for r in rows)
+                    rates = [round(f * peak, 1) for f in opts.rate_fractions]
+                for rate in rates:
+                    bar.set_postfix_str(f"batching {mode}, open loop, {rate:g} req/s")
+                    rows.append(flat(mode, "open", OPEN_CONNECTIONS, rate, measure(srv, url, body, OPEN_CONNECTIONS, opts.duration_s, rate), ort["samples_per_s"]))
+                    bar.update()
+    result["rows"] = rows
+    report.write(opts.out, "load", result, markdown(result))
+    plot(result, opts.out / "load.png")
+    return result
+
+
+def markdown(result: dict) -> str:
+    ort = result["ort_in_process"]
+    cols = [("batching", "mode", ""), ("loop", "loop", ""), ("conns", "connections", "d"), ("offered req/s", "offered_rps", ".1f"),
+            ("req/s", "rps", ".1f"), ("samples/s", "samples_per_s", ".1f"), ("x ORT B=%d" % ort["batch"], "ratio_to_ort", ".2f"),
+            ("p50 ms", "p50_ms", ".2f"), ("p95 ms", "p95_ms", ".2f"), ("p99 ms", "p99_ms", ".2f"), ("errors", "errors", "d"),
+            ("late", "late", "d"), ("client CPU s", "client_cpu_s", ".2f"), ("server CPU s", "server_cpu_s", ".2f")]
+    head = (f"{result['preset']}, {result['transport']} requests of B={result['request_batch']} ({result['request_bytes'] / 2**20:.2f} MiB), "
+            f"{result['duration_s']:g} s per run; in-process ONNX Runtime at B={ort['batch']}: {ort['samples_per_s']:.1f} samples/s "
+            f"(median {ort['median_ms']:.2f} ms). `late`: open-loop arrivals that found every connection busy.")
+    return head + "\n\n" + report.table(result["rows"], cols)
+
+
+def plot(result: dict, path: Path) -> None:
+    """Throughput and p99 against concurrency (closed loop) and against offered rate (open loop)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
+    ort = result["ort_in_process"]["samples_per_s"]
+    for mode in result["batching"]:
+        closed = [r for r in result["rows"] if r["mode"] == mode and r["loop"] == "closed"]
+        opened = [r for r in result["rows"] if r["mode"] == mode and r["loop"] == "open"]
+        n = [r["connections"] for r in closed]
+        axes[0].plot(n, [r["samples_per_s"] for r in closed], "o-", label=f"batching {mode}")
+        axes[1].plot(n, [r["p99_ms"] for r in closed], "o-", label=f"batching {mode}")
+        axes[2].plot([r["offered_rps"] for r in opened], [r["p99_ms"] for r in opened], "o-", label=f"batching {mode}")
+    axes[0].axhline(ort, color="k", ls="--", label=f"in-process ORT B={result['ort_in_process']['batch']}")
+    for ax, title, ylabel in zip(axes, ("closed loop: throughput", "closed loop: p99", "open loop: p99"), ("samples/s", "p99 ms", "p99 ms")):
+        ax.set_title(f"{result['preset']} {title}")
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=8)
+    for ax in axes[:2]:
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("concurrent connections")
+    axes[1].set_yscale("log")
+    axes[2].set_xlabel("offered requests/s")
+    axes[2].set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,153 @@
+"""`plans-bench peers`: the same ONNX graph, inputs and load generator (wrk) against this service,
+KServe's Python model server (V2 binary: the same body bytes as ours) and LitServe (the v1 JSON body:
+the same bytes as ours), each started in turn on a loopback port with its own batching on."""
+from __future__ import annotations
+
+import json
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from bench import graphs, report, server, wire
+from bench.loadgen import run_wrk
+from bench.peers import PEERS, Peer, ensure_venv
+from service import codec
+from service.engine import Engine
+
+OURS = "plans"
+
+
+@dataclass
+class Options:
+    preset: str = "wote"
+    peers: tuple[str, ...] = ("kserve", "litserve")
+    concurrency: tuple[int, ...] = (1, 16, 64)
+    duration_s: float = 10.0
+    max_batch_size: int = 16
+    batch_timeout_ms: float = 2.0
+    tiny: bool = False
+    out: Path = Path("bench/results")
+    command: tuple[str, ...] | None = None
+
+
+def check_answer(url: str, protocol: str, model: str, feeds: dict[str, np.ndarray], outputs: list[str], want: dict[str, np.ndarray]) -> None:
+    """One request through the server must give in-process ONNX Runtime's outputs."""
+    if protocol == "v2":
+        call = wire.V2Caller(url, model, outputs)
+        got = call(feeds)
+        call.close()
+    else:
+        body = wire.json_body(feeds)
+        req = urllib.request.Request(url, data=body.data, headers={"Content-Type": body.content_type}, method="POST")
+        with urllib.request.urlopen(req, timeout=60) as r:
+            got = codec.decode_outputs(json.loads(r.read())["outputs"])
+    for n in outputs:
+        np.testing.assert_allclose(got[n], want[n], rtol=1e-4, atol=1e-5, err_msg=f"{url} {n}")
+
+
+def load_rows(name: str, protocol: str, srv: server.Server, url: str, body, opts: Options, bar: tqdm) -> list[dict]:
+    """wrk at each concurrency against one server."""
+    rows = []
+    run_wrk(url, body, 4, 1.0)  # warm-up, discarded
+    for n in opts.concurrency:
+        bar.set_postfix_str(f"{name} {protocol}, {n} connections")
+        cpu0 = srv.cpu_seconds()
+        r = run_wrk(url, body, n, opts.duration_s)
+        lat = r["latency_ms"]
+        rows.append({"server": name, "protocol": protocol, "connections": n, "rps": r["rps"], "samples_per_s": r["samples_per_s"],
+                     "p50_ms": lat["p50"], "p99_ms": lat["p99"], "errors": r["errors"], "requests": r["requests"],
+                     "client_cpu_s": r["client_cpu_s"], "server_cpu_s": srv.cpu_seconds() - cpu0})
+        bar.update()
+    return rows
+
+
+def add_ratios(rows: list[dict]) -> None:
+    """For every row: our throughput / its throughput and its p99 / our p99, same protocol and concurrency."""
+    ours = {(r["protocol"], r["connections"]): r for r in rows if r["server"] == OURS}
+    for r in rows:
+        o = ours[(r["protocol"], r["connections"])]
+        r["ours_throughput_x"] = o["rps"] / r["rps"] if r["rps"] else float("inf")
+        r["p99_vs_ours_x"] = r["p99_ms"] / o["p99_ms"] if o["p99_ms"] else float("nan")
+
+
+def run(opts: Options) -> dict:
+    bm = graphs.prepare(opts.preset, opts.tiny)
+    reference = Engine(bm.onnx_path)
+    outputs = [n for n in reference.outputs if n not in wire.HIDDEN]
+    feeds = graphs.feeds(bm, 1)
+    want = reference.run(feeds, outputs)
+    bodies = {"v2": wire.v2_body(feeds, outputs), "json": wire.json_body(feeds)}
+    peers: list[Peer] = [PEERS[p] for p in opts.peers]
+    for p in peers:
+        ensure_venv(p)
+    protocols = list(dict.fromkeys(p.protocol for p in peers))
+    env = {"PLANS_MAX_BATCH_SIZE": str(opts.max_batch_size), "PLANS_MAX_QUEUE_DELAY_MS": str(opts.batch_timeout_ms)}
+    rows: list[dict] = []
+    total = len(opts.concurrency) * (len(protocols) + len(peers))
+    with tqdm(total=total, desc="peers", unit="run") as bar:
+        with server.service(bm.root, [opts.preset], opts.out / "logs" / "peers-plans.log", env) as srv:
+            for protocol in protocols:
+                url = srv.url + (f"/v2/models/{opts.preset}/infer" if protocol == "v2" else f"/v1/models/{opts.preset}/predict")
+                check_answer(url if protocol == "json" else srv.url, protocol, opts.preset, feeds, outputs, want)
+                rows += load_rows(OURS, protocol, srv, url, bodies[protocol], opts, bar)
+        for p in peers:
+            port = server.free_port()
+            cmd = p.command(bm.onnx_path, opts.preset, port, opts.max_batch_size, opts.batch_timeout_ms)
+            with server.Server(cmd, port, p.ready_path, opts.out / "logs" / f"peers-{p.name}.log") as srv:
+                url = srv.url + p.infer_path(opts.preset)
+                check_answer(url if p.protocol == "json" else srv.url, p.protocol, opts.preset, feeds, outputs, want)
+                rows += load_rows(p.name, p.protocol, srv, url, bodies[p.protocol], opts, bar)
+    add_ratios(rows)
+    result = report.header(opts.command) | {"preset": opts.preset, "weights": bm.weights, "duration_s": opts.duration_s,
+                                            "max_batch_size": opts.max_batch_size, "batch_timeout_ms": opts.batch_timeout_ms,
+                                            "request_bytes": {k: len(b.data) for k, b in bodies.items()}, "rows": rows,
+                                            "peer_versions": {p.name: requirement_version(p) for p in peers}}
+    report.write(opts.out, "peers", result, markdown(result))
+    plot(result, opts.out / "peers.png")
+    return result
+
+
+def requirement_version(peer: Peer) -> str:
+    """The pinned version of the peer's own package."""
+    for line in peer.requirements.read_text().splitlines():
+        if line.lower().startswith(f"{peer.name}=="):
+            return line.split("==", 1)[1]
+    return "?"
+
+
+def markdown(result: dict) -> str:
+    cols = [("server", "server", ""), ("protocol", "protocol", ""), ("conns", "connections", "d"), ("req/s", "rps", ".1f"),
+            ("p50 ms", "p50_ms", ".2f"), ("p99 ms", "p99_ms", ".2f"), ("ours / its req/s", "ours_throughput_x", ".2f"),
+            ("its p99 / ours", "p99_vs_ours_x", ".2f"), ("errors", "errors", "d"), ("client CPU s", "client_cpu_s", ".2f"),
+            ("server CPU s", "server_cpu_s", ".2f")]
+    head = (f"{result['preset']}, B=1 requests, {result['duration_s']:g} s per run, batching on everywhere it exists "
+            f"(max batch {result['max_batch_size']}, {result['batch_timeout_ms']:g} ms); peers: "
+            + ", ".join(f"{k} {v}" for k, v in result["peer_versions"].items()))
+    return head + "\n\n" + report.table(result["rows"], cols)
+
+
+def plot(result: dict, path: Path) -> None:
+    """Throughput and p99 against concurrency, one line per server and protocol."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for key in dict.fromkeys((r["server"], r["protocol"]) for r in result["rows"]):
+        rows = [r for r in result["rows"] if (r["server"], r["protocol"]) == key]
+        n = [r["connections"] for r in rows]
+        axes[0].plot(n, [r["rps"] for r in rows], "o-", label=f"{key[0]} ({key[1]})")
+        axes[1].plot(n, [r["p99_ms"] for r in rows], "o-", label=f"{key[0]} ({key[1]})")
+    for ax, title in zip(axes, ("throughput (req/s)", "p99 latency (ms)")):
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("concurrent connections")
+        ax.set_title(f"{result['preset']}: {title}")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,162 @@
+"""The ONNX Runtime engine on a hand-built graph: signature, metadata, numpy reference, IO binding,
+the provider it really runs on, and clear errors for bad model files."""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from onnx import TensorProto, helper
+
+from service.engine import CPU, CUDA, TENSORRT, Engine, ModelLoadError, ProviderOptions, select_providers
+
+CONFIG = {"preset": "wote", "num_anchors": 5}
+
+
+def tiny_scorer(path: Path) -> Path:
+    """cost_map = sigmoid(bev); fused_scores = scores + lam * sum_t,xy anchors; best_anchor = argmax: dynamic batch and anchors."""
+    f = TensorProto.FLOAT
+    inputs = [
+        helper.make_tensor_value_info("bev", f, ["batch", 2, 3, 3]),
+        helper.make_tensor_value_info("anchors", f, ["batch", "anchors", 4, 2]),
+        helper.make_tensor_value_info("scores", f, ["batch", "anchors"]),
+        helper.make_tensor_value_info("lam", f, ["batch"]),
+    ]
+    outputs = [
+        helper.make_tensor_value_info("cost_map", f, ["batch", 2, 3, 3]),
+        helper.make_tensor_value_info("fused_scores", f, ["batch", "anchors"]),
+        helper.make_tensor_value_info("best_anchor", TensorProto.INT64, ["batch"]),
+    ]
+    axes = helper.make_tensor("axes", TensorProto.INT64, [2], [2, 3])
+    one = helper.make_tensor("one", TensorProto.INT64, [1], [1])
+    nodes = [
+        helper.make_node("Sigmoid", ["bev"], ["cost_map"]),
+        helper.make_node("ReduceSum", ["anchors", "axes"], ["total"], keepdims=0),  # (B, A)
+        helper.make_node("Unsqueeze", ["lam", "one"], ["lam1"]),  # (B, 1)
+        helper.make_node("Mul", ["total", "lam1"], ["scaled"]),
+        helper.make_node("Add", ["scores", "scaled"], ["fused_scores"]),
+        helper.make_node("ArgMax", ["fused_scores"], ["best_anchor"], axis=1, keepdims=0),
+    ]
+    model = helper.make_model(helper.make_graph(nodes, "tiny", inputs, outputs, [axes, one]), opset_imports=[helper.make_opsetid("", 18)])
+    for key, value in {"preset": "wote", "graph": "learned", "variant": "fp32", "config": json.dumps(CONFIG)}.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save_model(model, str(path))
+    return path
+
+
+def reference(feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The same computation in float64 numpy."""
+    fused = feeds["scores"] + feeds["lam"][:, None] * feeds["anchors"].astype(np.float64).sum(axis=(2, 3))
+    return {"cost_map": 1.0 / (1.0 + np.exp(-feeds["bev"].astype(np.float64))), "fused_scores": fused, "best_anchor": fused.argmax(axis=1)}
+
+
+def random_feeds(batch: int, anchors: int, seed: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {
+        "bev": rng.normal(size=(batch, 2, 3, 3)).astype(np.float32),
+        "anchors": rng.normal(size=(batch, anchors, 4, 2)).astype(np.float32),
+        "scores": rng.normal(size=(batch, anchors)).astype(np.float32),
+        "lam": rng.uniform(0, 2, size=batch).astype(np.float32),
+    }
+
+
+def assert_matches_reference(out: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> None:
+    ref = reference(feeds)
+    np.testing.assert_allclose(out["cost_map"], ref["cost_map"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(out["fused_scores"], ref["fused_scores"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(out["best_anchor"], ref["best_anchor"])
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory) -> Path:
+    return tiny_scorer(tmp_path_factory.mktemp("engine") / "learned.onnx")
+
+
+def test_signature_and_metadata_come_from_the_file(model_path):
+    engine = Engine(model_path)
+    assert list(engine.inputs) == ["bev", "anchors", "scores", "lam"]
+    assert engine.inputs["anchors"].shape == (None, None, 4, 2) and engine.inputs["anchors"].dim_names[:2] == ("batch", "anchors")
+    assert engine.outputs["best_anchor"].dtype == "int64"
+    assert (engine.preset, engine.graph, engine.config) == ("wote", "learned", CONFIG)
+    assert engine.example_feeds(batch=3)["scores"].shape == (3, CONFIG["num_anchors"])
+
+
+@pytest.mark.parametrize("batch,anchors", [(1, 5), (4, 9)])
+def test_run_matches_a_numpy_reference_at_any_batch_and_anchor_count(model_path, batch, anchors):
+    feeds = random_feeds(batch, anchors, seed=batch)
+    assert_matches_reference(Engine(model_path, warmup=False).run(feeds), feeds)
+
+
+def test_run_returns_only_the_outputs_asked_for(model_path):
+    out = Engine(model_path).run(random_feeds(2, 5, seed=0), outputs=["best_anchor"])
+    assert list(out) == ["best_anchor"]
+
+
+def test_run_bound_reuses_buffers_for_one_shape_and_rebinds_for_another(model_path):
+    engine = Engine(model_path)
+    first, second, other = random_feeds(2, 5, 1), random_feeds(2, 5, 2), random_feeds(3, 7, 3)
+    out1 = engine.run_bound(first)
+    binding = engine._bound
+    out2 = engine.run_bound(second)
+    assert engine._bound is binding  # same shapes: same bound buffers, new values copied in
+    assert_matches_reference(out1, first)  # the first result was copied out, not overwritten by the second run
+    assert_matches_reference(out2, second)
+    assert_matches_reference(engine.run_bound(other), other)
+    assert engine._bound is not binding
+
+
+def test_asking_for_cuda_reports_the_provider_really_used(model_path, caplog):
+    with caplog.at_level(logging.WARNING, logger="plans.engine"):
+        engine = Engine(model_path, providers=(CUDA, CPU), options=ProviderOptions(cuda_graph=True))
+    info = engine.describe()
+    assert info["requested_providers"] == [CUDA, CPU] and info["provider"] == engine.session.get_providers()[0]
+    if engine.provider == CUDA:  # a machine with working CUDA libraries
+        assert not info["fallback"] and info["cuda_graph"]
+    else:  # this machine: onnxruntime-gpu without CUDA libraries falls back quietly; the engine says so
+        assert info["provider"] == CPU and info["fallback"] and not info["cuda_graph"]
+        assert "runs it on CPUExecutionProvider" in caplog.text
+        feeds = random_feeds(2, 5, 4)
+        assert_matches_reference(engine.run_bound(feeds), feeds)  # run_bound still works, without CUDA graphs
+
+
+def test_providers_the_build_lacks_are_skipped_in_order():
+    available = ort.get_available_providers()
+    assert select_providers(["NoSuchExecutionProvider", CPU]) == [CPU]
+    assert select_providers(["NoSuchExecutionProvider"]) == [CPU]
+    assert select_providers([TENSORRT, CUDA, CPU]) == [p for p in (TENSORRT, CUDA, CPU) if p in available]
+
+
+def test_provider_options_carry_the_cuda_and_tensorrt_settings(tmp_path):
+    options = ProviderOptions(cudnn_conv_algo_search="EXHAUSTIVE", cuda_graph=True, trt_fp16=True, trt_cache_dir=str(tmp_path))
+    assert options.for_provider(CUDA) == {"device_id": "0", "cudnn_conv_algo_search": "EXHAUSTIVE", "enable_cuda_graph": "1"}
+    trt = options.for_provider(TENSORRT)
+    assert trt["trt_fp16_enable"] == "True" and trt["trt_engine_cache_enable"] == "True" and trt["trt_engine_cache_path"] == str(tmp_path)
+    assert "trt_engine_cache_path" not in ProviderOptions().for_provider(TENSORRT)
+    assert options.for_provider(CPU) == {}
+    with pytest.raises(ValueError, match="cudnn_conv_algo_search"):
+        ProviderOptions(cudnn_conv_algo_search="FASTEST")
+
+
+def test_threads_setting_reaches_the_session(model_path):
+    engine = Engine(model_path, threads=1, optimization="extended")
+    opts = engine.session.get_session_options()
+    assert opts.intra_op_num_threads == 1
+    assert opts.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+
+
+def test_missing_truncated_and_non_onnx_files_raise_naming_the_file(model_path, tmp_path):
+    with pytest.raises(ModelLoadError, match=r"absent\.onnx: model file not found"):
+        Engine(tmp_path / "absent.onnx")
+    truncated = tmp_path / "truncated.onnx"
+    truncated.write_bytes(model_path.read_bytes()[: model_path.stat().st_size // 2])
+    with pytest.raises(ModelLoadError, match=r"truncated\.onnx: not a loadable ONNX model"):
+        Engine(truncated)
+    other = tmp_path / "weights.onnx"
+    other.write_text('{"this": "is JSON, not ONNX"}')
+    with pytest.raises(ModelLoadError, match=r"weights\.onnx: not a loadable ONNX model"):
+        Engine(other)

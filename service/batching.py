@@ -102,12 +102,13 @@ class Batcher:
 
     async def _loop(self) -> None:
         while True:
-            await self._arrived.wait()
+            if not self._pending:
+                self._arrived.clear()
+                await self._arrived.wait()
+                continue
             batch = await self._collect()
             if batch:
                 await self._execute(batch)
-            elif not self._pending:
-                self._arrived.clear()
 
     async def _collect(self) -> list[Pending]:
         """Wait until the head's key has max_batch_size samples or its max_queue_delay is over; take them."""

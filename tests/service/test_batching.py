@@ -1,0 +1,121 @@
+"""Micro-batching: concurrent requests share engine calls yet each gets its own answer; limits answer 503/504."""
+from __future__ import annotations
+
+import asyncio
+
+import httpx
+import numpy as np
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from service.batching import Batcher, BatchLimits
+from service.client import AsyncClient
+from service.engine import Engine
+from service.errors import ApiError
+from service.model_api import ModelAPI, Params
+from tests.service.conftest import make_inputs, make_settings
+
+
+def direct(engines: dict[str, Engine], inputs: dict[str, np.ndarray], source: str, lam: float) -> dict[str, np.ndarray]:
+    """The same request run straight on ONNX Runtime sessions of its own (style graph first when needed)."""
+    feeds = dict(inputs)
+    if "style" not in feeds:
+        feeds["style"] = engines["style"].run({"history": feeds.pop("history")})["style"]
+    engine = engines[source]
+    feeds["lam"] = np.full(len(feeds["ego"]), lam, np.float32)
+    return engine.run({n: feeds[n] for n in engine.inputs})
+
+
+def counter(url: str, name: str) -> float:
+    families = text_string_to_metric_families(httpx.get(f"{url}/metrics").text)
+    return sum(s.value for f in families for s in f.samples if s.name == name and s.labels.get("model") == "wote")
+
+
+def test_concurrent_distinct_requests_each_get_their_own_answer(server, tiny):
+    cases = [dict(batch=1 + i % 3, anchors=(8, 16)[i % 2], seed=100 + i, history=i % 5 == 0) for i in range(40)]
+    requests = [(make_inputs(tiny.configs["wote"], **c), "rule" if i % 3 == 0 else "learned", 0.25 * (i % 4)) for i, c in enumerate(cases)]
+    execs_before = counter(server, "plans_inference_exec_count_total")
+
+    async def send_all():
+        async with AsyncClient(server) as client:
+            return await asyncio.gather(*[client.predict("wote", **x, cost_source=s, lam=lam) for x, s, lam in requests])
+
+    answers = asyncio.run(send_all())
+    engines = {g: Engine(tiny.model_dir / "wote" / f"{g}.onnx", warmup=False) for g in ("style", "learned", "rule")}
+    for (inputs, source, lam), got in zip(requests, answers):
+        want = direct(engines, inputs, source, lam)
+        for name in ("fused_scores", "anchor_cost", "best_anchor"):
+            np.testing.assert_allclose(got[name], want[name], atol=1e-5, err_msg=name)
+    executions = counter(server, "plans_inference_exec_count_total") - execs_before
+    assert executions < len(requests)  # some requests shared an engine call
+
+
+@pytest.fixture(scope="module")
+def api(tiny):
+    api = ModelAPI("wote", make_settings(tiny, max_batch_size=8))
+    api.setup()
+    return api
+
+
+def job(api: ModelAPI, tiny, seed: int, anchors: int = 16):
+    return api.decode(make_inputs(tiny.configs["wote"], batch=1, anchors=anchors, seed=seed), Params(outputs=("fused_scores",)))
+
+
+def run(coro_fn, api: ModelAPI, limits: BatchLimits):
+    """Run `coro_fn(batcher)` with a started batcher, stopping it after."""
+
+    async def main():
+        batcher = Batcher(api, limits)
+        batcher.start()
+        try:
+            return await coro_fn(batcher)
+        finally:
+            await batcher.stop()
+
+    return asyncio.run(main())
+
+
+def test_full_queue_answers_503_with_retry_after(api, tiny):
+    limits = BatchLimits(max_batch_size=8, max_queue_delay_s=0.3, queue_limit=2, timeout_s=5.0)
+
+    async def scenario(batcher):
+        waiting = [asyncio.create_task(batcher.submit(job(api, tiny, s))) for s in (1, 2)]
+        await asyncio.sleep(0.05)  # both queued, the batch window still open
+        with pytest.raises(ApiError) as refused:
+            await batcher.submit(job(api, tiny, 3))
+        answers = await asyncio.gather(*waiting)
+        return refused.value, answers
+
+    refused, answers = run(scenario, api, limits)
+    assert refused.status == 503 and refused.headers["Retry-After"] == "1"
+    assert [a.batch_size for a in answers] == [2, 2]  # the two queued ones ran as one batch
+
+
+def test_request_past_its_timeout_gets_504_and_leaves_the_queue(api, tiny):
+    limits = BatchLimits(max_batch_size=8, max_queue_delay_s=0.5, queue_limit=8, timeout_s=0.05)
+
+    async def scenario(batcher):
+        with pytest.raises(ApiError) as late:
+            await batcher.submit(job(api, tiny, 4))
+        return late.value, batcher.queued
+
+    late, queued = run(scenario, api, limits)
+    assert late.status == 504 and queued == 0
+
+
+def test_failing_batch_fails_only_its_requests(api, tiny):
+    limits = BatchLimits(max_batch_size=8, max_queue_delay_s=0.05, queue_limit=8, timeout_s=5.0)
+    good = job(api, tiny, 5, anchors=16)
+    bad = job(api, tiny, 6, anchors=8)  # another key: its own batch
+    bad.feeds["ego"] = bad.feeds["ego"].astype(np.float64)  # past validation: ONNX Runtime refuses the dtype
+
+    async def scenario(batcher):
+        results = await asyncio.gather(batcher.submit(bad), batcher.submit(good), return_exceptions=True)
+        after = await batcher.submit(job(api, tiny, 7, anchors=8))  # the next batch of the failed key runs
+        return results, after
+
+    (failed, ok), after = run(scenario, api, limits)
+    assert isinstance(failed, ApiError) and failed.status == 503
+    want = api.engines["learned"].run(good.feeds, ["fused_scores"])["fused_scores"]
+    np.testing.assert_array_equal(ok.arrays["fused_scores"], want)
+    assert after.arrays["fused_scores"].shape == (1, 8)

@@ -4,6 +4,8 @@ does not depend on the weights' values), exported once to ONNX and cached by con
 from __future__ import annotations
 
 import hashlib
+import os
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,8 +78,14 @@ def prepare(preset: str, tiny: bool = False, cache: Path = CACHE) -> BenchModel:
     exporter = Path(sys.modules[export_preset.__module__].__file__).read_bytes()  # a changed exporter re-exports
     key = hashlib.sha256(f"{cfg.to_json()}|{sha}|{torch.__version__}|{onnx.__version__}".encode() + exporter).hexdigest()[:16]
     root = Path(cache) / key
-    if not all((root / cfg.name / f"{g}.onnx").exists() for g in model.graph_names):
-        export_preset(model, root, checkpoint_sha256=sha)
+    if not root.exists():  # export beside it, then rename: a killed run never leaves half a model directory
+        tmp = root.with_name(f"{key}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        export_preset(model, tmp, checkpoint_sha256=sha)
+        try:
+            tmp.rename(root)
+        except OSError:  # another process exported the same key first
+            shutil.rmtree(tmp, ignore_errors=True)
     return BenchModel(cfg, model, root, weights)
 
 

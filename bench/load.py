@@ -21,7 +21,9 @@ class Options:
     preset: str = "wote"
     concurrency: tuple[int, ...] = (1, 4, 16, 64)
     rate_fractions: tuple[float, ...] = (0.25, 0.5, 0.75, 0.9)  # open-loop rates, of the closed-loop peak (batching on)
+    rates: tuple[float, ...] = ()  # explicit open-loop rates (req/s), instead of the fractions
     duration_s: float = 10.0
+    warmup_s: float = 1.0  # a discarded wrk run before each server's measurements (0: none)
     transport: str = "msgpack"
     request_batch: int = 1
     batching: dict[str, int] = field(default_factory=lambda: {"on": 16, "off": 1})  # mode -> PLANS_MAX_BATCH_SIZE
@@ -65,14 +67,15 @@ def run(opts: Options) -> dict:
                                             "request_bytes": len(body.data), "duration_s": opts.duration_s, "weights": bm.weights,
                                             "ort_in_process": ort, "batching": opts.batching, "service_env": {**server.SERVICE_DEFAULTS, **opts.service_env}}
     rows: list[dict] = []
-    rates: list[float] = []
-    total = len(opts.batching) * (len(opts.concurrency) + len(opts.rate_fractions))
+    rates: list[float] = list(opts.rates)
+    total = len(opts.batching) * (len(opts.concurrency) + len(opts.rates or opts.rate_fractions))
     with tqdm(total=total, desc="load", unit="run") as bar:
         for mode, max_batch in opts.batching.items():
             env = {**opts.service_env, "PLANS_MAX_BATCH_SIZE": str(max(max_batch, opts.request_batch))}
             with server.service(bm.root, [opts.preset], opts.out / "logs" / f"load-{mode}.log", env) as srv:
                 url = srv.url + url_path
-                run_wrk(url, body, 4, 1.0)  # warm-up, discarded
+                if opts.warmup_s > 0:
+                    run_wrk(url, body, 4, opts.warmup_s)  # warm-up, discarded
                 for n in opts.concurrency:
                     bar.set_postfix_str(f"batching {mode}, closed loop, {n} connections")
                     rows.append(flat(mode, "closed", n, None, measure(srv, url, body, n, opts.duration_s), ort["samples_per_s"]))

@@ -26,6 +26,7 @@ class Options:
     peers: tuple[str, ...] = ("kserve", "litserve")
     concurrency: tuple[int, ...] = (1, 16, 64)
     duration_s: float = 10.0
+    warmup_s: float = 1.0  # a discarded wrk run before each server's measurements (0: none)
     max_batch_size: int = 16
     batch_timeout_ms: float = 2.0
     tiny: bool = False
@@ -51,7 +52,8 @@ def check_answer(url: str, protocol: str, model: str, feeds: dict[str, np.ndarra
 def load_rows(name: str, protocol: str, srv: server.Server, url: str, body, opts: Options, bar: tqdm) -> list[dict]:
     """wrk at each concurrency against one server."""
     rows = []
-    run_wrk(url, body, 4, 1.0)  # warm-up, discarded
+    if opts.warmup_s > 0:
+        run_wrk(url, body, 4, opts.warmup_s)  # warm-up, discarded
     for n in opts.concurrency:
         bar.set_postfix_str(f"{name} {protocol}, {n} connections")
         cpu0 = srv.cpu_seconds()

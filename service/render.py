@@ -18,7 +18,7 @@ def colormap(values: np.ndarray, name: str) -> np.ndarray:
     """Values in [0, 1] -> (..., 3) uint8 RGB through a matplotlib colormap (imported only here)."""
     from matplotlib import colormaps
 
-    return (colormaps[name](np.clip(values, 0.0, 1.0))[..., :3] * 255).astype(np.uint8)
+    return (np.asarray(colormaps[name](np.clip(values, 0.0, 1.0)))[..., :3] * 255).astype(np.uint8)
 
 
 def to_pixels(xy: np.ndarray, cfg: dict[str, Any], scale: float) -> np.ndarray:

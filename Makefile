@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test test-all clean
+.PHONY: run test test-all clean bench-deps bench-latency bench-load bench-peers
 
 $(VENV): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -21,6 +21,19 @@ test: $(VENV)
 
 test-all: $(VENV)
 	$(BIN)/pytest -q
+
+# Benchmarks (bench/, docs/bench.md): minutes each, not part of `make test`; results go to bench/results/.
+bench-deps:
+	@command -v wrk >/dev/null || { apt-get update -qq && apt-get install -y -qq wrk; }
+
+bench-latency: $(VENV)
+	$(BIN)/plans-bench latency
+
+bench-load: $(VENV) bench-deps
+	$(BIN)/plans-bench load
+
+bench-peers: $(VENV) bench-deps
+	$(BIN)/plans-bench peers
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -8,8 +8,9 @@ import onnxruntime as ort
 from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
 from onnxruntime.transformers.onnx_model import OnnxModel
 
-# Ops kept in fp32 beyond onnxruntime's defaults: bilinear sampling reads metric coordinates
-# (a half-precision grid coordinate is ~0.1 cell off at 200 cells) and ORT's CUDA GridSample is fp32-only.
+# Ops kept in fp32 beyond onnxruntime's defaults: ORT's CUDA GridSample kernel exists for float only, so an
+# fp16 GridSample would be placed on the CPU. (The converter rounds a blocked node's inputs and outputs to fp16,
+# so blocking keeps only the op's own arithmetic in fp32, not the values around it.)
 FP32_OPS = ("GridSample",)
 STANDARD_DOMAINS = ("", "ai.onnx")
 

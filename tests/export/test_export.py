@@ -99,7 +99,7 @@ def test_fp32_and_fp16_files_pass_the_full_onnx_checker(exported, preset, graph)
 
 
 @pytest.mark.parametrize("preset,graph", GRAPHS)
-def test_fp16_keeps_wire_dtypes_and_samples_in_fp32(exported, preset, graph):
+def test_fp16_keeps_wire_dtypes_and_runs_grid_sample_in_fp32(exported, preset, graph):
     d = exported.preset_dir(preset)
     full, half = onnx.load(str(d / f"{graph}.onnx")), onnx.load(str(d / f"{graph}.fp16.onnx"))
     wire = lambda m: [(v.name, v.type.tensor_type.elem_type, dims(v)) for v in [*m.graph.input, *m.graph.output]]  # noqa: E731

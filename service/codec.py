@@ -134,7 +134,7 @@ def decode_inputs(inputs: object, max_bytes: int) -> dict[str, np.ndarray]:
 def encode_tensor(array: np.ndarray, fmt: str) -> dict[str, Any]:
     """numpy -> wire tensor: bytes in msgpack, base64 text in JSON."""
     arr = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
-    data = arr.tobytes()
+    data = memoryview(arr.reshape(-1)).cast("B")  # no copy: msgpack and base64 read the array's own bytes
     return {"dtype": arr.dtype.name, "shape": list(arr.shape), "data": data if fmt == MSGPACK else base64.b64encode(data).decode()}
 
 

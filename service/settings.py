@@ -27,7 +27,7 @@ class Settings(BaseSettings):
     optimization: str = Field("all", description="ONNX Runtime graph optimization level")
     warmup: bool = Field(True, description="run each graph once before reporting ready")
     max_batch_size: int = Field(32, ge=1, le=4096, description="samples per engine call (and per request)")
-    max_queue_delay_ms: float = Field(2.0, ge=0.0, le=1000.0, description="longest wait for a batch to fill")
+    max_queue_delay_ms: float = Field(0.0, ge=0.0, le=1000.0, description="longest wait for a batch to fill; 0: take what queued while the engine was busy")
     queue_limit: int = Field(256, ge=1, description="requests waiting per model before 503")
     request_timeout_s: float = Field(10.0, gt=0.0, description="a request waiting longer gets 504")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="largest request body (413 above)")

@@ -3,8 +3,6 @@ KServe's Python model server (V2 binary: the same body bytes as ours) and LitSer
 the same bytes as ours), each started in turn on a loopback port with its own batching on."""
 from __future__ import annotations
 
-import json
-import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,16 +12,17 @@ from tqdm import tqdm
 from bench import graphs, report, server, wire
 from bench.loadgen import run_wrk
 from bench.peers import PEERS, Peer, ensure_venv
-from service import codec
 from service.engine import Engine
 
 OURS = "plans"
+OUR_PROTOCOLS = ("msgpack", "v2", "json")  # msgpack: our own; v2: KServe's bytes; json: LitServe's bytes
 
 
 @dataclass
 class Options:
     preset: str = "wote"
     peers: tuple[str, ...] = ("kserve", "litserve")
+    our_protocols: tuple[str, ...] = OUR_PROTOCOLS
     concurrency: tuple[int, ...] = (1, 16, 64)
     duration_s: float = 10.0
     warmup_s: float = 1.0  # a discarded wrk run before each server's measurements (0: none)
@@ -34,17 +33,15 @@ class Options:
     command: tuple[str, ...] | None = None
 
 
-def check_answer(url: str, protocol: str, model: str, feeds: dict[str, np.ndarray], outputs: list[str], want: dict[str, np.ndarray]) -> None:
+def check_answer(url: str, protocol: str, model: str, feeds: dict[str, np.ndarray], outputs: list[str], want: dict[str, np.ndarray], path: str | None = None) -> None:
     """One request through the server must give in-process ONNX Runtime's outputs."""
     if protocol == "v2":
         call = wire.V2Caller(url, model, outputs)
-        got = call(feeds)
-        call.close()
     else:
-        body = wire.json_body(feeds)
-        req = urllib.request.Request(url, data=body.data, headers={"Content-Type": body.content_type}, method="POST")
-        with urllib.request.urlopen(req, timeout=60) as r:
-            got = codec.decode_outputs(json.loads(r.read())["outputs"])
+        call = wire.TRANSPORTS[protocol](url, model, outputs)
+        call.path = path or call.path
+    got = call(feeds)
+    call.close()
     for n in outputs:
         np.testing.assert_allclose(got[n], want[n], rtol=1e-4, atol=1e-5, err_msg=f"{url} {n}")
 
@@ -67,12 +64,17 @@ def load_rows(name: str, protocol: str, srv: server.Server, url: str, body, opts
 
 
 def add_ratios(rows: list[dict]) -> None:
-    """For every row: our throughput / its throughput and its p99 / our p99, same protocol and concurrency."""
-    ours = {(r["protocol"], r["connections"]): r for r in rows if r["server"] == OURS}
+    """Each row against ours at the same concurrency: over the same protocol (same bytes), and over our
+    fastest protocol (same tensors): our req/s over its req/s, its p99 over our p99."""
+    ours = [r for r in rows if r["server"] == OURS]
     for r in rows:
-        o = ours[(r["protocol"], r["connections"])]
-        r["ours_throughput_x"] = o["rps"] / r["rps"] if r["rps"] else float("inf")
-        r["p99_vs_ours_x"] = r["p99_ms"] / o["p99_ms"] if o["p99_ms"] else float("nan")
+        same = next(o for o in ours if (o["protocol"], o["connections"]) == (r["protocol"], r["connections"]))
+        best = max((o for o in ours if o["connections"] == r["connections"]), key=lambda o: o["rps"])
+        r["ours_throughput_x"] = same["rps"] / r["rps"] if r["rps"] else float("inf")
+        r["p99_vs_ours_x"] = r["p99_ms"] / same["p99_ms"]
+        r["ours_best"] = best["protocol"]
+        r["ours_best_throughput_x"] = best["rps"] / r["rps"] if r["rps"] else float("inf")
+        r["p99_vs_ours_best_x"] = r["p99_ms"] / best["p99_ms"]
 
 
 def run(opts: Options) -> dict:
@@ -81,11 +83,11 @@ def run(opts: Options) -> dict:
     outputs = [n for n in reference.outputs if n not in wire.HIDDEN]
     feeds = graphs.feeds(bm, 1)
     want = reference.run(feeds, outputs)
-    bodies = {"v2": wire.v2_body(feeds, outputs), "json": wire.json_body(feeds)}
     peers: list[Peer] = [PEERS[p] for p in opts.peers]
     for p in peers:
         ensure_venv(p)
-    protocols = list(dict.fromkeys(p.protocol for p in peers))
+    protocols = list(dict.fromkeys([*opts.our_protocols, *(p.protocol for p in peers)]))  # ours over every peer's protocol
+    bodies = {protocol: wire.BODIES[protocol](feeds, outputs) for protocol in protocols}
     env = {"PLANS_MAX_BATCH_SIZE": str(opts.max_batch_size), "PLANS_MAX_QUEUE_DELAY_MS": str(opts.batch_timeout_ms)}
     rows: list[dict] = []
     total = len(opts.concurrency) * (len(protocols) + len(peers))
@@ -93,14 +95,14 @@ def run(opts: Options) -> dict:
         with server.service(bm.root, [opts.preset], opts.out / "logs" / "peers-plans.log", env) as srv:
             for protocol in protocols:
                 url = srv.url + (f"/v2/models/{opts.preset}/infer" if protocol == "v2" else f"/v1/models/{opts.preset}/predict")
-                check_answer(url if protocol == "json" else srv.url, protocol, opts.preset, feeds, outputs, want)
+                check_answer(srv.url, protocol, opts.preset, feeds, outputs, want)
                 rows += load_rows(OURS, protocol, srv, url, bodies[protocol], opts, bar)
         for p in peers:
             port = server.free_port()
             cmd = p.command(bm.onnx_path, opts.preset, port, opts.max_batch_size, opts.batch_timeout_ms)
             with server.Server(cmd, port, p.ready_path, opts.out / "logs" / f"peers-{p.name}.log") as srv:
                 url = srv.url + p.infer_path(opts.preset)
-                check_answer(url if p.protocol == "json" else srv.url, p.protocol, opts.preset, feeds, outputs, want)
+                check_answer(srv.url, p.protocol, opts.preset, feeds, outputs, want, p.infer_path(opts.preset))
                 rows += load_rows(p.name, p.protocol, srv, url, bodies[p.protocol], opts, bar)
     add_ratios(rows)
     result = report.header(opts.command) | {"preset": opts.preset, "weights": bm.weights, "duration_s": opts.duration_s,
@@ -123,7 +125,8 @@ def requirement_version(peer: Peer) -> str:
 def markdown(result: dict) -> str:
     cols = [("server", "server", ""), ("protocol", "protocol", ""), ("conns", "connections", "d"), ("req/s", "rps", ".1f"),
             ("p50 ms", "p50_ms", ".2f"), ("p99 ms", "p99_ms", ".2f"), ("ours / its req/s", "ours_throughput_x", ".2f"),
-            ("its p99 / ours", "p99_vs_ours_x", ".2f"), ("errors", "errors", "d"), ("client CPU s", "client_cpu_s", ".2f"),
+            ("its p99 / ours", "p99_vs_ours_x", ".2f"), ("ours best", "ours_best", ""), ("ours best / its req/s", "ours_best_throughput_x", ".2f"),
+            ("its p99 / ours best", "p99_vs_ours_best_x", ".2f"), ("errors", "errors", "d"), ("client CPU s", "client_cpu_s", ".2f"),
             ("server CPU s", "server_cpu_s", ".2f")]
     head = (f"{result['preset']}, B=1 requests, {result['duration_s']:g} s per run, batching on everywhere it exists "
             f"(max batch {result['max_batch_size']}, {result['batch_timeout_ms']:g} ms); peers: "

@@ -45,7 +45,7 @@ def test_load_smoke_counts_requests_paces_the_open_loop_and_the_client_costs_les
 def test_peers_smoke_every_server_answers_the_same_and_is_measured(tiny_wote, needs_wrk, tmp_path):
     from bench.peers import compare
 
-    result = compare.run(compare.Options(concurrency=(2,), duration_s=1.0, warmup_s=0.0, tiny=True, out=tmp_path))  # checks each answer
+    result = compare.run(compare.Options(our_protocols=("v2",), concurrency=(2,), duration_s=1.0, warmup_s=0.0, tiny=True, out=tmp_path))  # checks each answer
     servers = {(r["server"], r["protocol"]) for r in result["rows"]}
     assert servers == {("plans", "v2"), ("plans", "json"), ("kserve", "v2"), ("litserve", "json")}
     assert all(r["errors"] == 0 and r["rps"] > 0 for r in result["rows"])

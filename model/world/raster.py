@@ -1,0 +1,80 @@
+"""Rasters of a scene on a grid over the preset's extent: the 8-class semantic map, the host's predicted
+future occupancy, and the ground-truth 4-channel cost map (dynamic, offroad, static, drivability)."""
+from __future__ import annotations
+
+import numpy as np
+
+from model.config import PlanSConfig
+from model.world.scene import PEDESTRIAN, STATIC, VEHICLE, EGO_HALF, Scene, box_distance, lane_offset, on_road
+
+BACKGROUND, ROAD, WALKWAY, CENTERLINE, STATIC_OBJECT, VEHICLE_ID, PEDESTRIAN_ID, EGO_ID = range(8)
+SWEEP_S = 1.5  # s: the dynamic channel covers each agent's footprint over this horizon
+OCCUPANCY_TIMES = (0.5, 1.0, 1.5)  # s: future occupancy the host's world model predicts
+STATIC_MARGIN = 0.5  # m around stationary obstacles
+CENTERLINE_HALF = 0.3  # m: half width of the painted route centreline (at least half a cell)
+MARGIN_BASE, MARGIN_PER_SPEED = 0.8, 0.15  # m, m per m/s
+MARGIN_STYLE_GAIN = 1.2  # conservative x1.6, neutral x1.0, aggressive x0.4
+
+
+def cell_points(cfg: PlanSConfig, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Metric centres (h, w) of an h x w grid over the preset's extent: x down the rows, y across the columns."""
+    xs = cfg.x_min + (np.arange(h) + 0.5) * (cfg.x_max - cfg.x_min) / h
+    ys = cfg.y_min + (np.arange(w) + 0.5) * (cfg.y_max - cfg.y_min) / w
+    return np.meshgrid(xs, ys, indexing="ij")
+
+
+def safety_margin(speed: float, style: np.ndarray) -> float:
+    """Dilation of agents' swept footprints: grows with ego speed, shrinks with aggressiveness mean(style)."""
+    return (MARGIN_BASE + MARGIN_PER_SPEED * speed) * (1.0 + 0.5 * MARGIN_STYLE_GAIN - MARGIN_STYLE_GAIN * float(np.mean(style)))
+
+
+def _inside(scene: Scene, kinds: tuple[int, ...], x: np.ndarray, y: np.ndarray, t: float = 0.0) -> np.ndarray:
+    """True where a box of one of `kinds` covers the point at time t."""
+    boxes = scene.boxes[np.isin(scene.boxes[:, 6], kinds)]
+    if not len(boxes):
+        return np.zeros(x.shape, dtype=bool)
+    return (box_distance(boxes, x, y, t, t) <= 0.0).any(axis=0)
+
+
+def semantic_raster(scene: Scene, cfg: PlanSConfig, h: int, w: int) -> np.ndarray:
+    """Class ids (h, w) uint8: 0 background, 1 road, 2 walkway, 3 route centreline, 4 static, 5 vehicle, 6 pedestrian, 7 ego."""
+    x, y = cell_points(cfg, h, w)
+    d = lane_offset(scene, x, y)
+    sem = np.zeros((h, w), dtype=np.uint8)
+    walk = (d > scene.road_left) & (d < scene.road_left + scene.walk_width) | (d < scene.road_right) & (d > scene.road_right - scene.walk_width)
+    sem[walk] = WALKWAY
+    sem[on_road(scene, x, y)] = ROAD
+    half = max(CENTERLINE_HALF, 0.5 * (cfg.y_max - cfg.y_min) / w)
+    sem[np.abs(d) < half] = CENTERLINE
+    if len(scene.boxes):
+        inside = box_distance(scene.boxes, x, y) <= 0.0  # (N, h, w)
+        for kind, cls in ((STATIC, STATIC_OBJECT), (VEHICLE, VEHICLE_ID), (PEDESTRIAN, PEDESTRIAN_ID)):
+            sem[inside[scene.boxes[:, 6] == kind].any(axis=0)] = cls
+    sem[(np.abs(x) <= EGO_HALF[0]) & (np.abs(y) <= EGO_HALF[1])] = EGO_ID
+    return sem
+
+
+def future_occupancy(scene: Scene, cfg: PlanSConfig, h: int, w: int) -> np.ndarray:
+    """(len(OCCUPANCY_TIMES), h, w) float32: where moving agents will be, as a host world model predicts it."""
+    x, y = cell_points(cfg, h, w)
+    return np.stack([_inside(scene, (VEHICLE, PEDESTRIAN), x, y, t) for t in OCCUPANCY_TIMES]).astype(np.float32)
+
+
+def agent_distance(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Distance (h, w) to the nearest moving agent's footprint swept over SWEEP_S (inf without agents)."""
+    boxes = scene.boxes[np.isin(scene.boxes[:, 6], (VEHICLE, PEDESTRIAN))]
+    if not len(boxes):
+        return np.full(x.shape, np.inf)
+    return box_distance(boxes, x, y, 0.0, SWEEP_S).min(axis=0)
+
+
+def cost_gt(scene: Scene, cfg: PlanSConfig, style: np.ndarray | None = None) -> np.ndarray:
+    """Ground truth (4, H, W) float32 in {0, 1} for the scene's style (or `style`) at the config's grid."""
+    x, y = cell_points(cfg, cfg.grid_h, cfg.grid_w)
+    margin = safety_margin(scene.speed, scene.style if style is None else style)
+    dynamic = agent_distance(scene, x, y) <= margin
+    statics = scene.boxes[scene.boxes[:, 6] == STATIC]
+    static = (box_distance(statics, x, y) <= STATIC_MARGIN).any(axis=0) if len(statics) else np.zeros(x.shape, dtype=bool)
+    offroad = ~on_road(scene, x, y)
+    drivable = np.abs(lane_offset(scene, x, y)) <= 0.5 * scene.lane_width - 0.5
+    return np.stack([dynamic, offroad, static, drivable]).astype(np.float32)

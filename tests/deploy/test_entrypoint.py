@@ -2,7 +2,7 @@
 
 The command, its arguments and its environment are read from the Dockerfile's runtime stage (built
 as the CPU image), with only the host, port and model dir changed; torch and the other training-only
-packages are made unimportable, as they are in the image.
+packages and our packages that the image does not copy (model, export, bench) are made unimportable.
 """
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import httpx
@@ -23,16 +24,23 @@ from service.engine import Engine
 from tests.deploy import dockerfile as df
 from tests.deploy.conftest import free_port
 
-TRAINING_ONLY = df.load_script("runtime_requirements").TRAINING_ONLY
+
+def absent_from_image() -> set[str]:
+    """Top-level modules the runtime image lacks: the training-only pins and our packages it does not copy."""
+    include = tomllib.loads((df.ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    copies = [i.args.split()[:-1] for i in df.stage("runtime") if i.keyword == "COPY" and "--from=" not in i.args]
+    copied = {Path(src).name for srcs in copies for src in srcs}
+    return set(df.load_script("runtime_requirements").TRAINING_ONLY) | ({p.rstrip("*") for p in include} - copied)
+
 
 BIN = Path(sys.executable).parent
 READY_TIMEOUT_S = 90.0
-BLOCKER = f'''
+BLOCKER = '''
 import importlib.abc, sys
 class Blocked(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in {set(TRAINING_ONLY)!r}:
-            raise ImportError(f"{{name}} is not in the serving image")
+        if name.split(".")[0] in ABSENT:
+            raise ImportError(f"{name} is not in the serving image")
 sys.meta_path.insert(0, Blocked())
 '''
 
@@ -90,7 +98,7 @@ def inflight(url: str) -> float:
 
 
 def test_container_command_serves_passes_healthcheck_and_drains_on_sigterm(tiny_model_dir: Path, tmp_path: Path) -> None:
-    (tmp_path / "sitecustomize.py").write_text(BLOCKER)
+    (tmp_path / "sitecustomize.py").write_text(f"ABSENT = {sorted(absent_from_image())!r}\n" + BLOCKER)
     port, log = free_port(), tmp_path / "serve.log"
     url = f"http://127.0.0.1:{port}"
     with log.open("w") as out:

@@ -1,4 +1,5 @@
-"""`plans-bench latency | load | peers`: measure, print the table, write JSON + markdown + PNG to --out."""
+"""`plans-bench latency | load | peers`: measure, print the table, write JSON + markdown + PNG to --out;
+`plans-bench targets`: the headline (each target's measured ratio) from the latest results, as out/README.md."""
 from __future__ import annotations
 
 import argparse
@@ -32,6 +33,7 @@ def parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--out", type=Path, default=Path("bench/results"), help="where the JSON, tables and PNGs go")
     common.add_argument("--tiny", action="store_true", help="tiny configs (smoke runs), not the contract's shapes")
+    common.add_argument("--name", help="base name of the result files (default: the benchmark's name)")
     sub = p.add_subparsers(dest="bench", required=True)
 
     lat = sub.add_parser("latency", parents=[common], help="per-call latency of every path, per preset and batch")
@@ -59,6 +61,7 @@ def parser() -> argparse.ArgumentParser:
     peers.add_argument("--duration", type=float, default=10.0, help="seconds per run")
     peers.add_argument("--max-batch-size", type=int, default=16)
     peers.add_argument("--batch-timeout-ms", type=float, default=2.0)
+    sub.add_parser("targets", parents=[common], help="the headline: each target's measured ratio, from the latest results")
     return p
 
 
@@ -71,24 +74,29 @@ def main(argv: list[str] | None = None) -> None:
 
         opts = latency.Options(presets=tuple(args.presets.split(",")), batches=args.batches, transports=tuple(args.transports.split(",")),
                                budget=Budget(iters=args.iters, seconds=args.seconds), tiny=args.tiny, max_request_mb=args.max_request_mb,
-                               service_env=env_pairs(args.service_env), out=args.out, command=command)
+                               service_env=env_pairs(args.service_env), out=args.out, command=command, name=args.name or "latency")
         latency.run(opts)
-        print((args.out / "latency.md").read_text())
+        print((args.out / f"{opts.name}.md").read_text())
     elif args.bench == "load":
         from bench import load
 
         opts = load.Options(preset=args.preset, concurrency=args.concurrency, rate_fractions=args.rate_fractions, duration_s=args.duration,
                             transport=args.transport, batching={"on": args.max_batch_size, "off": 1}, service_env=env_pairs(args.service_env),
-                            tiny=args.tiny, out=args.out, command=command)
+                            tiny=args.tiny, out=args.out, command=command, name=args.name or "load")
         load.run(opts)
-        print((args.out / "load.md").read_text())
+        print((args.out / f"{opts.name}.md").read_text())
+    elif args.bench == "targets":
+        from bench import targets
+
+        print(targets.write(args.out))
     else:
         from bench.peers import compare
 
         opts = compare.Options(preset=args.preset, peers=tuple(args.peers.split(",")), concurrency=args.concurrency, duration_s=args.duration,
-                               max_batch_size=args.max_batch_size, batch_timeout_ms=args.batch_timeout_ms, tiny=args.tiny, out=args.out, command=command)
+                               max_batch_size=args.max_batch_size, batch_timeout_ms=args.batch_timeout_ms, tiny=args.tiny, out=args.out, command=command,
+                               name=args.name or "peers")
         compare.run(opts)
-        print((args.out / "peers.md").read_text())
+        print((args.out / f"{opts.name}.md").read_text())
 
 
 if __name__ == "__main__":

@@ -27,7 +27,8 @@ class Options:
     max_request_mb: float = 700.0  # larger requests are skipped (and say so): memory on a 24 GiB machine
     service_env: dict[str, str] = field(default_factory=dict)
     out: Path = Path("bench/results")
-    command: tuple[str, ...] | None = None  # what the result files say reproduces them (default: sys.argv)
+    command: tuple[str, ...] | None = None
+    name: str = "latency"  # result files: out/<name>.{json,md,png}  # what the result files say reproduces them (default: sys.argv)
 
 
 def row(preset: str, batch: int, path: str, times: np.ndarray, flops: float, **extra) -> dict:
@@ -107,8 +108,8 @@ def run(opts: Options) -> dict:
         rows += through_service(bm, opts, floor["flops_per_sample"], opts.out / "logs")
     add_ratios(rows)
     result |= {"floor": floors, "rows": rows}
-    report.write(opts.out, "latency", result, markdown(result))
-    plot(result, opts.out / "latency.png")
+    report.write(opts.out, opts.name, result, markdown(result))
+    plot(result, opts.out / f"{opts.name}.png")
     return result
 
 

@@ -33,6 +33,7 @@ class Options:
     tiny: bool = False
     out: Path = Path("bench/results")
     command: tuple[str, ...] | None = None
+    name: str = "load"  # result files: out/<name>.{json,md,png}
 
 
 def ort_throughput(bm: graphs.BenchModel, batch: int, budget: Budget) -> dict:
@@ -88,8 +89,8 @@ def run(opts: Options) -> dict:
                     rows.append(flat(mode, "open", OPEN_CONNECTIONS, rate, measure(srv, url, body, OPEN_CONNECTIONS, opts.duration_s, rate), ort["samples_per_s"]))
                     bar.update()
     result["rows"] = rows
-    report.write(opts.out, "load", result, markdown(result))
-    plot(result, opts.out / "load.png")
+    report.write(opts.out, opts.name, result, markdown(result))
+    plot(result, opts.out / f"{opts.name}.png")
     return result
 
 

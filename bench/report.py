@@ -62,8 +62,9 @@ def table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
 def write(out: Path, name: str, result: dict, markdown: str) -> None:
     """out/<name>.json and out/<name>.md (the machine and command on top of the table)."""
     out.mkdir(parents=True, exist_ok=True)
+    result["machine"]["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     (out / f"{name}.json").write_text(json.dumps(result, indent=2) + "\n")
     m = result["machine"]
     head = (f"`{result['command']}` at {result['utc']} on {m['cores']} x {m['cpu']}, {m['memory_gib']} GiB, "
-            f"load average {m['load_average_1_5_15']} (1/5/15 min)\n\n")
+            f"load average {m['load_average_1_5_15']} at the start, {m['load_average_end']} at the end (1/5/15 min)\n\n")
     (out / f"{name}.md").write_text(head + markdown + "\n")

@@ -31,6 +31,7 @@ class Options:
     tiny: bool = False
     out: Path = Path("bench/results")
     command: tuple[str, ...] | None = None
+    name: str = "peers"  # result files: out/<name>.{json,md,png}
 
 
 def check_answer(url: str, protocol: str, model: str, feeds: dict[str, np.ndarray], outputs: list[str], want: dict[str, np.ndarray], path: str | None = None) -> None:
@@ -109,8 +110,8 @@ def run(opts: Options) -> dict:
                                             "max_batch_size": opts.max_batch_size, "batch_timeout_ms": opts.batch_timeout_ms,
                                             "request_bytes": {k: len(b.data) for k, b in bodies.items()}, "rows": rows,
                                             "peer_versions": {p.name: requirement_version(p) for p in peers}}
-    report.write(opts.out, "peers", result, markdown(result))
-    plot(result, opts.out / "peers.png")
+    report.write(opts.out, opts.name, result, markdown(result))
+    plot(result, opts.out / f"{opts.name}.png")
     return result
 
 

@@ -17,6 +17,7 @@ from service.runtime import Runtime
 from service.settings import Settings
 
 log = logging.getLogger("plans.app")
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -56,4 +57,6 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
 
 def create_app_from_env() -> FastAPI:
     """For `uvicorn --factory` and multi-worker runs: settings from the `PLANS_*` environment."""
+    if not logging.getLogger().handlers:  # a spawned worker: log like the parent
+        logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
     return create_app(Settings())

@@ -9,6 +9,7 @@ import sys
 import uvicorn
 from pydantic import ValidationError
 
+from service.app import LOG_FORMAT
 from service.settings import Settings
 
 
@@ -28,7 +29,7 @@ def main(argv: list[str] | None = None) -> None:
         Settings()  # fail here, with the message, rather than inside each worker
     except ValidationError as exc:
         sys.exit(f"plans-serve: invalid settings:\n{exc}")
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=args.log_level.upper(), format=LOG_FORMAT)
     uvicorn.run("service.app:create_app_from_env", factory=True, host=args.host, port=args.port, workers=args.workers, log_level=args.log_level)
 
 

@@ -14,7 +14,7 @@ from model.scorer import PlanS
 
 SMALL = {
     "wote": WoteConfig(grid_h=16, grid_w=16, bev_channels=8, film_hidden=16, decoder_hidden=8, semantic_h=32, semantic_w=48),
-    "resworld": ResWorldConfig(grid_h=50, grid_w=50, bev_channels=16, style_dim=16, query_dim=32, prior_grid=25, film_hidden=16,
+    "resworld": ResWorldConfig(grid_h=20, grid_w=20, bev_channels=16, style_dim=16, query_dim=32, prior_grid=10, film_hidden=16,
                                decoder_hidden=8, ffn_hidden=64, prior_heads=4, deform_heads=4, refine_layers=1),
 }
 

@@ -1,14 +1,15 @@
 """The manifest: every file with its sha256; missing, truncated and altered files named; staleness."""
 from __future__ import annotations
 
+import hashlib
 import shutil
+import subprocess
+import sys
 
 import pytest
 
 from export.manifest import MANIFEST, IntegrityError, is_current, read_manifest, sha256_file, verify
 from tests.export.conftest import write_checkpoint
-
-import hashlib
 
 
 def test_manifest_lists_every_graph_file_with_its_sha256(exported):
@@ -74,8 +75,5 @@ def test_is_current_only_for_the_same_checkpoint_and_intact_files(exported, copy
 
 
 def test_manifest_module_reads_without_torch():
-    import subprocess
-    import sys
-
     code = "import sys, export.manifest; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)

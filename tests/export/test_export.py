@@ -21,7 +21,6 @@ from tests.export.conftest import SMALL
 
 GRAPHS = [("wote", g) for g in ("style", "learned", "rule", "residual")] + [("resworld", g) for g in ("style", "coupler")]
 VARIANTS = {"fp32": "{g}.onnx", "opt": "{g}.opt.onnx", "fp16": "{g}.fp16.onnx"}
-ELEM = {TensorProto.FLOAT: "float32", TensorProto.UINT8: "uint8", TensorProto.INT64: "int64"}
 
 
 def dims(value: onnx.ValueInfoProto) -> list[str | int]:

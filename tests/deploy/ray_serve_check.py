@@ -1,4 +1,4 @@
-"""Run by tests/deploy/test_ray.py inside a network namespace of its own (only loopback exists there).
+"""Run by tests/deploy/test_ray.py inside network and PID namespaces of its own (only loopback exists there).
 
 Starts a local Ray instance, deploys deploy/ray/serve_app.py with two replicas, sends concurrent
 predictions through Ray's HTTP proxy on 127.0.0.1 and checks each against a direct engine run.

@@ -35,16 +35,22 @@ def test_build_rejects_bad_settings_before_any_replica_starts() -> None:
         build({"models": "nope"})
 
 
-def netns_prefix() -> list[str]:
-    """`unshare -n` with loopback up: Ray's servers (some bind every interface) are reachable from nowhere else."""
-    probe = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"], capture_output=True, timeout=10)
+# New network and PID namespaces: only loopback exists, so Ray's servers (Serve's replica gRPC
+# server binds every interface) are reachable from nowhere else, and when the check ends or is
+# killed every Ray process in the namespace dies with it.
+UNSHARE = ["unshare", "--net", "--pid", "--fork", "--kill-child", "--mount-proc"]
+
+
+def namespaced(argv: list[str]) -> list[str]:
+    """`argv` inside fresh namespaces with loopback up (skip where this machine cannot make them)."""
+    probe = subprocess.run([*UNSHARE, "ip", "link", "set", "lo", "up"], capture_output=True, timeout=10)
     if probe.returncode != 0:
-        pytest.skip(f"cannot make a network namespace here: {probe.stderr.decode().strip()}")
-    return ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "netns"]
+        pytest.skip(f"cannot make network and PID namespaces here: {probe.stderr.decode().strip()}")
+    return [*UNSHARE, "sh", "-c", 'ip link set lo up && exec "$@"', "netns", *argv]
 
 
 def test_two_replicas_answer_through_the_ray_http_proxy(tiny_model_dir: Path) -> None:
     check = [sys.executable, str(ROOT / "tests/deploy/ray_serve_check.py"), str(tiny_model_dir)]
-    out = subprocess.run(netns_prefix() + check, capture_output=True, text=True, timeout=CHECK_TIMEOUT_S)
+    out = subprocess.run(namespaced(check), capture_output=True, text=True, timeout=CHECK_TIMEOUT_S)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-6000:]
     assert "ok: 8 requests answered by {'RUNNING': 2}" in out.stdout

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from export.manifest import MANIFEST, verify
 from service.engine import Engine, TensorSpec
 from service.errors import bad_request, unprocessable
 from service.settings import Settings
@@ -69,8 +70,12 @@ class ModelAPI:
 
     # -- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
-        """Load (and warm) every graph of the preset; a missing file stops startup with its path."""
+        """Check the files against the export's manifest (when there is one), then load and warm every graph."""
         s = self.settings
+        if (s.model_dir / self.name / MANIFEST).is_file():
+            verify(s.model_dir / self.name)  # IntegrityError names a missing, truncated or altered file
+        else:
+            log.warning("%s: no %s in %s: graph files not checked against their sha256", self.name, MANIFEST, s.model_dir / self.name)
         for graph in (STYLE_GRAPH, *self.sources.values()):
             path = s.graph_path(self.name, graph)
             if not path.is_file():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import shutil
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from pydantic import ValidationError
 
+from export.manifest import IntegrityError, write_manifest
 from service.app import create_app
 from service.metrics import Window
 from service.render import colormap, render_png, to_pixels
@@ -39,6 +41,20 @@ def test_bad_settings_stop_with_a_message(monkeypatch, field, value, text):
 def test_startup_names_the_missing_graph(tmp_path):
     app = create_app(Settings(model_dir=tmp_path, models=["wote"], providers=["CPUExecutionProvider"]))
     with pytest.raises(FileNotFoundError, match=str(tmp_path / "wote" / "style.onnx")):
+        with TestClient(app):
+            pass
+
+
+def test_startup_refuses_a_graph_altered_after_export(tiny, tmp_path):
+    shutil.copytree(tiny.model_dir / "resworld", tmp_path / "resworld")
+    write_manifest(tmp_path / "resworld", {"files": ["style.onnx", "coupler.onnx"]})
+    with open(tmp_path / "resworld" / "coupler.onnx", "r+b") as f:  # flip one byte, keep the size
+        f.seek(100)
+        byte = f.read(1)
+        f.seek(100)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    app = create_app(Settings(model_dir=tmp_path, models=["resworld"], providers=["CPUExecutionProvider"]))
+    with pytest.raises(IntegrityError, match="coupler.onnx: sha256 differs"):
         with TestClient(app):
             pass
 

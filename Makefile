@@ -23,8 +23,9 @@ test-all: $(VENV)
 	$(BIN)/pytest -q
 
 # Benchmarks (bench/, docs/bench.md): minutes each, not part of `make test`; results go to bench/results/.
-bench-deps:
+bench-deps: $(VENV)
 	@command -v wrk >/dev/null || { apt-get update -qq && apt-get install -y -qq wrk; }
+	@test -x $(BIN)/py-spy || $(BIN)/pip install --quiet -e '.[test,bench]'
 
 bench-latency: $(VENV)
 	$(BIN)/plans-bench latency

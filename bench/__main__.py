@@ -61,6 +61,12 @@ def parser() -> argparse.ArgumentParser:
     peers.add_argument("--duration", type=float, default=10.0, help="seconds per run")
     peers.add_argument("--max-batch-size", type=int, default=16)
     peers.add_argument("--batch-timeout-ms", type=float, default=2.0)
+    prof = sub.add_parser("profile", parents=[common], help="py-spy profile of the server under sequential B=1 requests")
+    prof.add_argument("--preset", default="wote")
+    prof.add_argument("--transport", default="msgpack", help="see bench.wire.TRANSPORTS")
+    prof.add_argument("--seconds", type=float, default=10.0)
+    prof.add_argument("--service-env", action="append", default=[], metavar="PLANS_X=V")
+
     sub.add_parser("targets", parents=[common], help="the headline: each target's measured ratio, from the latest results")
     return p
 
@@ -84,6 +90,13 @@ def main(argv: list[str] | None = None) -> None:
                             transport=args.transport, batching={"on": args.max_batch_size, "off": 1}, service_env=env_pairs(args.service_env),
                             tiny=args.tiny, out=args.out, command=command, name=args.name or "load")
         load.run(opts)
+        print((args.out / f"{opts.name}.md").read_text())
+    elif args.bench == "profile":
+        from bench import profile
+
+        opts = profile.Options(preset=args.preset, transport=args.transport, seconds=args.seconds, service_env=env_pairs(args.service_env),
+                               tiny=args.tiny, out=args.out, command=command, name=args.name or "profile")
+        profile.run(opts)
         print((args.out / f"{opts.name}.md").read_text())
     elif args.bench == "targets":
         from bench import targets

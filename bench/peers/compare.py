@@ -27,7 +27,7 @@ class Options:
     duration_s: float = 10.0
     warmup_s: float = 1.0  # a discarded wrk run before each server's measurements (0: none)
     max_batch_size: int = 16
-    batch_timeout_ms: float = 2.0
+    batch_timeout_ms: float = 2.0  # LitServe's batch_timeout (KServe's Python server has no batcher)
     tiny: bool = False
     out: Path = Path("bench/results")
     command: tuple[str, ...] | None = None
@@ -89,7 +89,7 @@ def run(opts: Options) -> dict:
         ensure_venv(p)
     protocols = list(dict.fromkeys([*opts.our_protocols, *(p.protocol for p in peers)]))  # ours over every peer's protocol
     bodies = {protocol: wire.BODIES[protocol](feeds, outputs) for protocol in protocols}
-    env = {"PLANS_MAX_BATCH_SIZE": str(opts.max_batch_size), "PLANS_MAX_QUEUE_DELAY_MS": str(opts.batch_timeout_ms)}
+    env = {"PLANS_MAX_BATCH_SIZE": str(opts.max_batch_size)}  # our own queue delay: the service's default
     rows: list[dict] = []
     total = len(opts.concurrency) * (len(protocols) + len(peers))
     with tqdm(total=total, desc="peers", unit="run") as bar:
@@ -129,8 +129,9 @@ def markdown(result: dict) -> str:
             ("its p99 / ours", "p99_vs_ours_x", ".2f"), ("ours best", "ours_best", ""), ("ours best / its req/s", "ours_best_throughput_x", ".2f"),
             ("its p99 / ours best", "p99_vs_ours_best_x", ".2f"), ("errors", "errors", "d"), ("client CPU s", "client_cpu_s", ".2f"),
             ("server CPU s", "server_cpu_s", ".2f")]
-    head = (f"{result['preset']}, B=1 requests, {result['duration_s']:g} s per run, batching on everywhere it exists "
-            f"(max batch {result['max_batch_size']}, {result['batch_timeout_ms']:g} ms); peers: "
+    head = (f"{result['preset']}, B=1 requests, {result['duration_s']:g} s per run, batching on where the server has it: "
+            f"max batch {result['max_batch_size']}, ours with its default queue delay, LitServe with batch_timeout "
+            f"{result['batch_timeout_ms']:g} ms; KServe's Python server has no batcher. Peers: "
             + ", ".join(f"{k} {v}" for k, v in result["peer_versions"].items()))
     return head + "\n\n" + report.table(result["rows"], cols)
 

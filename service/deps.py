@@ -30,6 +30,18 @@ def require_token(request: Request, runtime: RuntimeDep) -> None:
 
 Authorized = [Depends(require_token)]  # router-level: every inference route checks the token
 
+_TENSOR = {"oneOf": [{"type": "object", "required": ["dtype", "shape", "data"], "properties": {
+    "dtype": {"enum": ["float32", "float16", "uint8", "int64"]}, "shape": {"type": "array", "items": {"type": "integer"}},
+    "data": {"type": "string", "description": "bytes (msgpack bin) or base64 text (JSON)"}}}, {"type": "array"}]}
+_REQUEST = {"type": "object", "required": ["inputs"], "properties": {
+    "inputs": {"type": "object", "additionalProperties": _TENSOR},
+    "parameters": {"type": "object", "properties": {"lambda": {"type": "number"}, "cost_source": {"enum": ["learned", "rule", "residual"]},
+                                                    "outputs": {"type": "array", "items": {"type": "string"}},
+                                                    "output_dtype": {"enum": ["float32", "float16"]}}}}}
+V1_BODY = {"requestBody": {"required": True, "content": {"application/msgpack": {"schema": _REQUEST}, "application/json": {"schema": _REQUEST}}}}
+V2_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {"type": "object", "required": ["inputs"]}},
+                                                          "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
+
 
 async def read_body(request: Request, limit: int) -> bytes:
     """The raw body, refused with 413 as soon as it is known to exceed `limit` bytes (before decoding)."""

@@ -6,13 +6,13 @@ import asyncio
 from fastapi import APIRouter, Request, Response
 
 from service import codec
-from service.deps import Authorized, RuntimeDep, read_body
+from service.deps import V1_BODY, Authorized, RuntimeDep, read_body
 from service.render import render_png
 
 router = APIRouter(tags=["render"], dependencies=Authorized)
 
 
-@router.post("/v1/models/{model}/render", response_class=Response, responses={200: {"content": {"image/png": {}}}})
+@router.post("/v1/models/{model}/render", response_class=Response, responses={200: {"content": {"image/png": {}}}}, openapi_extra=V1_BODY)
 async def render(model: str, request: Request, runtime: RuntimeDep) -> Response:
     """Sample 0 of the request: four channel panels, anchors coloured by fused score (best in white) or the waypoints."""
     with runtime.track(model) as outcome:

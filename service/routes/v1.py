@@ -4,12 +4,12 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 
 from service import codec
-from service.deps import Authorized, RuntimeDep, read_body
+from service.deps import V1_BODY, Authorized, RuntimeDep, read_body
 
 router = APIRouter(tags=["v1"], dependencies=Authorized)
 
 
-@router.post("/v1/models/{model}/predict", response_class=Response)
+@router.post("/v1/models/{model}/predict", response_class=Response, openapi_extra=V1_BODY)
 async def predict(model: str, request: Request, runtime: RuntimeDep) -> Response:
     """Run the model on the body's `inputs` with its `parameters`."""
     with runtime.track(model) as outcome:

@@ -6,7 +6,7 @@ from importlib.metadata import version
 from fastapi import APIRouter, Request, Response
 
 from service import kserve
-from service.deps import Authorized, RuntimeDep, read_body
+from service.deps import V2_BODY, Authorized, RuntimeDep, read_body
 from service.errors import ApiError, overloaded
 
 router = APIRouter(tags=["v2"])
@@ -52,7 +52,7 @@ async def model_ready(model: str, runtime: RuntimeDep) -> Response:
     return Response(status_code=200)
 
 
-@infer_router.post("/v2/models/{model}/infer", response_class=Response)
+@infer_router.post("/v2/models/{model}/infer", response_class=Response, openapi_extra=V2_BODY)
 async def infer(model: str, request: Request, runtime: RuntimeDep) -> Response:
     """Inputs as JSON data or binary tails; `lambda`, `cost_source`, `output_dtype` as request parameters."""
     with runtime.track(model) as outcome:

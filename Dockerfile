@@ -6,8 +6,8 @@
 #                                --build-arg PROVIDERS=CPUExecutionProvider .
 ARG BASE_IMAGE=nvidia/cuda:13.0.2-cudnn-runtime-ubuntu24.04
 
-# ---- python: Ubuntu's Python 3.12 in a virtual environment, the base of both stages below
-FROM ${BASE_IMAGE} AS python
+# ---- base: Ubuntu's Python 3.12 in a virtual environment, shared by both stages below
+FROM ${BASE_IMAGE} AS base
 ENV DEBIAN_FRONTEND=noninteractive \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
@@ -24,7 +24,7 @@ RUN apt-get update \
     && python3 -m venv "$VIRTUAL_ENV"
 
 # ---- export: torch (its CPU build; no GPU is needed to export) writes models/<preset>/<graph>.onnx
-FROM python AS export
+FROM base AS export
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 WORKDIR /src
 COPY pyproject.toml README.md ./
@@ -40,7 +40,7 @@ COPY weights/ weights/
 RUN plans-export --weights-dir weights --out models
 
 # ---- runtime: the service and its pinned dependencies, no torch
-FROM python AS runtime
+FROM base AS runtime
 ARG PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider
 WORKDIR /opt/plans
 COPY pyproject.toml README.md /tmp/src/
@@ -48,6 +48,8 @@ COPY deploy/runtime_requirements.py /tmp/src/deploy/
 RUN python3 /tmp/src/deploy/runtime_requirements.py /tmp/src/pyproject.toml > /tmp/src/requirements.txt \
     && pip install -r /tmp/src/requirements.txt
 COPY service/ /tmp/src/service/
+# the service checks graph files against the export manifest (hashlib and safetensors, no torch)
+COPY export/__init__.py export/manifest.py /tmp/src/export/
 RUN pip install --no-deps /tmp/src && rm -rf /tmp/src \
     && useradd --system --uid 10001 --user-group --no-create-home --shell /usr/sbin/nologin plans
 COPY --from=export /src/models/ /opt/plans/models/

@@ -2,7 +2,7 @@
 
 The command, its arguments and its environment are read from the Dockerfile's runtime stage (built
 as the CPU image), with only the host, port and model dir changed; torch and the other training-only
-packages and our packages that the image does not copy (model, export, bench) are made unimportable.
+packages and the parts of our packages that the image does not copy are made unimportable.
 """
 from __future__ import annotations
 
@@ -26,11 +26,17 @@ from tests.deploy.conftest import free_port
 
 
 def absent_from_image() -> set[str]:
-    """Top-level modules the runtime image lacks: the training-only pins and our packages it does not copy."""
+    """Modules the runtime image lacks: the training-only pins, and our packages or modules it does not copy."""
     include = tomllib.loads((df.ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
-    copies = [i.args.split()[:-1] for i in df.stage("runtime") if i.keyword == "COPY" and "--from=" not in i.args]
-    copied = {Path(src).name for srcs in copies for src in srcs}
-    return set(df.load_script("runtime_requirements").TRAINING_ONLY) | ({p.rstrip("*") for p in include} - copied)
+    sources = [src.rstrip("/") for i in df.stage("runtime") if i.keyword == "COPY" and "--from=" not in i.args for src in i.args.split()[:-1]]
+    absent = set(df.load_script("runtime_requirements").TRAINING_ONLY)
+    for package in (p.rstrip("*") for p in include):
+        files = [s for s in sources if s.split("/")[0] == package]
+        if package in files:  # the whole package is copied
+            continue
+        shipped = {Path(f).stem for f in files}
+        absent |= {f"{package}.{m.stem}" for m in (df.ROOT / package).glob("*.py") if m.stem not in shipped} if files else {package}
+    return absent
 
 
 BIN = Path(sys.executable).parent
@@ -39,7 +45,7 @@ BLOCKER = '''
 import importlib.abc, sys
 class Blocked(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ABSENT:
+        if name in ABSENT or name.split(".")[0] in ABSENT:
             raise ImportError(f"{name} is not in the serving image")
 sys.meta_path.insert(0, Blocked())
 '''

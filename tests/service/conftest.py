@@ -62,12 +62,13 @@ def tiny_models() -> dict[str, PlanS]:
 
 
 @pytest.fixture(scope="session")
-def tiny(request: pytest.FixtureRequest) -> Tiny:
+def tiny(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Tiny:
     """Export the tiny presets once per source version (kept in pytest's cache: the export takes ~40 s)."""
     from export.onnx_export import export_preset
 
     models = tiny_models()
-    cache = request.config.cache.mkdir("plans-tiny-models")
+    store = getattr(request.config, "cache", None)  # absent under -p no:cacheprovider
+    cache = store.mkdir("plans-tiny-models") if store else tmp_path_factory.mktemp("plans-tiny-models")
     target = cache / source_key()
     if not target.is_dir():
         from export.cli import quiet

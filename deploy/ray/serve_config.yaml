@@ -1,5 +1,5 @@
 # Ray Serve config for a cluster:  serve deploy deploy/ray/serve_config.yaml
-# Every node needs this package installed (`pip install '.[ray]'`) and the exported graphs at model_dir.
+# Every node needs this checkout (deploy/ is not installed), `pip install '.[ray]'`, and the graphs at model_dir.
 proxy_location: EveryNode
 http_options:
   host: 0.0.0.0

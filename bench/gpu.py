@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -60,6 +61,22 @@ def measure(name: str, path: Path, feeds: dict[str, np.ndarray], want: dict[str,
     return s | {"status": "ok" if ok else f"MISMATCH (rel err {err:.1e} > {TOLERANCE[precision]:g})", "rel_err": err, "outputs": got}
 
 
+def _hard_limit(signum: int, frame: object) -> None:
+    raise TimeoutError("SIGTERM at the script's hard time limit")
+
+
+def cell(name: str, path: Path, feeds: dict[str, np.ndarray], want: dict[str, np.ndarray] | None, budget: Budget, stop_at: float) -> dict:
+    """One provider at one batch size, unless the deadline passed; a provider that fails says why."""
+    if time.monotonic() > stop_at:
+        return {"status": "skipped (deadline)"}
+    if name != "cpu" and want is None:
+        return {"status": "skipped (no CPU reference)"}
+    try:
+        return measure(name, path, feeds, want, budget)
+    except Exception as exc:  # a provider that fails on this graph or shape: say so, go on
+        return {"status": f"failed: {type(exc).__name__}: {str(exc)[:120]}"}
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--presets", default="wote,resworld")
@@ -72,24 +89,24 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     stop_at = time.monotonic() + args.deadline
     budget = Budget(iters=100, seconds=args.seconds, warmup=3)
+    signal.signal(signal.SIGTERM, _hard_limit)
+    models = {p: graphs.prepare(p, args.tiny) for p in args.presets.split(",")}
+    cells = [(p, b) for p in models for b in map(int, args.batches.split(","))]
+    feeds = {(p, b): graphs.feeds(models[p], b) for p, b in cells}  # made once: resworld's B=32 is 1.3 GB
+    want: dict[tuple[str, int], dict[str, np.ndarray]] = {}
     rows = []
-    for preset in args.presets.split(","):
-        bm = graphs.prepare(preset, args.tiny)
-        for batch in map(int, args.batches.split(",")):
-            feeds, want = graphs.feeds(bm, batch), None
-            for name in args.configs.split(","):
-                if time.monotonic() > stop_at:
-                    r = {"status": "skipped (deadline)"}
-                else:
-                    try:
-                        r = measure(name, bm.onnx_path, feeds, want, budget)
-                    except Exception as exc:  # a provider that fails on this graph or shape: say so, go on
-                        r = {"status": f"failed: {type(exc).__name__}: {str(exc)[:120]}"}
+    try:
+        for name in args.configs.split(","):  # provider by provider: the slow TensorRT builds come last
+            for preset, batch in cells:
+                r = cell(name, models[preset].onnx_path, feeds[(preset, batch)], want.get((preset, batch)), budget, stop_at)
                 if name == "cpu" and "outputs" in r:
-                    want = r["outputs"]
+                    want[(preset, batch)] = r["outputs"]
                 r.pop("outputs", None)
                 rows.append({"preset": preset, "batch": batch, "config": name, **r})
                 print(f"{preset:9s} B={batch:<3d} {name:22s} {r.get('median_ms', float('nan')):9.3f} ms  {r['status']}", flush=True)
+    except TimeoutError as exc:  # gpu.sh's hard limit: report what was measured
+        print(f"stopped: {exc}", flush=True)
+    rows.sort(key=lambda r: (list(models).index(r["preset"]), r["batch"]))
     base = {(r["preset"], r["batch"]): r["median_ms"] for r in rows if r["config"] == "cpu" and "median_ms" in r}
     for r in rows:
         if "median_ms" in r and (r["preset"], r["batch"]) in base:

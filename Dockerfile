@@ -31,10 +31,9 @@ COPY pyproject.toml README.md ./
 COPY deploy/runtime_requirements.py deploy/
 RUN python3 deploy/runtime_requirements.py pyproject.toml torch > torch.txt \
     && pip install --index-url "$TORCH_INDEX" -r torch.txt
+# only what the export imports, so that a change to service/ does not redo the export
 COPY model/ model/
 COPY export/ export/
-COPY service/ service/
-COPY bench/ bench/
 RUN pip install .
 COPY weights/ weights/
 RUN plans-export --weights-dir weights --out models
@@ -60,7 +59,7 @@ USER 10001:10001
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=5s --start-period=120s --retries=3 \
     CMD ["python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v2/health/ready', timeout=4)"]
-# uvicorn finishes the requests in flight on SIGTERM, then exits 0
+# on SIGTERM uvicorn stops accepting, finishes the requests in flight, then shuts the engines down
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["plans-serve"]
 CMD ["--host", "0.0.0.0", "--port", "8000"]

@@ -109,5 +109,5 @@ def test_dockerignore_sends_every_copied_file_and_nothing_else() -> None:
         assert files, f"COPY {src}: nothing of it is committed"
         assert all(sent_to_docker(f, rules) for f in files), src
     assert not sent_to_docker("service/__pycache__/app.cpython-312.pyc", rules)
-    for outside in (".venv/bin/python", "tests/deploy/test_dockerfile.py", ".git/HEAD", "deploy/k8s/deployment.yaml"):
+    for outside in (".venv/bin/python", "tests/deploy/test_dockerfile.py", ".git/HEAD", "deploy/k8s/deployment.yaml", "bench/__main__.py"):
         assert not sent_to_docker(outside, rules)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.service.conftest import Tiny, client, make_inputs, make_settings, tiny  # noqa: F401  (fixtures reused)
+from tests.service.conftest import Tiny, client, make_inputs, tiny  # noqa: F401  (fixtures and helpers reused)
 
 
 @pytest.fixture(scope="session")

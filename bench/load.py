@@ -130,9 +130,9 @@ def plot(result: dict, path: Path) -> None:
     for ax in axes[:2]:
         ax.set_xscale("log", base=2)
         ax.set_xlabel("concurrent connections")
-    axes[1].set_yscale("log")
+    for ax in axes:
+        ax.set_yscale("log")
     axes[2].set_xlabel("offered requests/s")
-    axes[2].set_yscale("log")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

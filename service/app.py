@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 
 from service.deps import error_response
+from service.drain import Drain, DrainGate
 from service.errors import ApiError
 from service.routes import ops, render, v1, v2
 from service.runtime import Runtime
@@ -26,7 +27,11 @@ def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         runtime = app.state.runtime
-        await runtime.start()
+        try:
+            await runtime.start()
+        except Exception as exc:  # a missing, truncated or altered graph: say so in one line, then fail startup
+            log.error("startup refused: %s", exc)
+            raise
         try:
             yield
         finally:
@@ -34,6 +39,8 @@ def create_app(settings: Settings) -> FastAPI:
 
     app = FastAPI(title="plans", summary="PLAN-S style-conditioned BEV cost maps", lifespan=lifespan)
     app.state.runtime = Runtime(settings)
+    app.state.drain = Drain()  # set on SIGTERM by plans-serve: new requests 503 while admitted ones finish
+    app.add_middleware(DrainGate, drain=app.state.drain)
     for router in (v1.router, v2.router, v2.infer_router, render.router, ops.router):
         app.include_router(router)
     app.add_exception_handler(ApiError, _api_error)

@@ -35,6 +35,8 @@ class Settings(BaseSettings):
     max_history: int = Field(256, ge=2, le=256, description="largest history length L (the export allows 256)")
     api_token: SecretStr | None = Field(None, description="bearer token required on inference routes when set")
     stats_window_s: float = Field(60.0, gt=0.0, description="sliding window of /v1/stats")
+    shared_memory: bool = Field(False, description="serve the V2 system shared-memory extension (regions under /dev/shm) to colocated clients")
+    drain_timeout_s: float = Field(15.0, gt=0.0, le=3600.0, description="after SIGTERM: longest wait for admitted requests before exit")
 
     @field_validator("models", "providers", mode="before")
     @classmethod

@@ -13,7 +13,7 @@ from starlette.exceptions import HTTPException
 from service.deps import error_response
 from service.drain import Drain, DrainGate
 from service.errors import ApiError
-from service.routes import ops, render, v1, v2
+from service.routes import ops, render, shm, v1, v2
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -41,7 +41,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.runtime = Runtime(settings)
     app.state.drain = Drain()  # set on SIGTERM by plans-serve: new requests 503 while admitted ones finish
     app.add_middleware(DrainGate, drain=app.state.drain)
-    for router in (v1.router, v2.router, v2.infer_router, render.router, ops.router):
+    for router in (v1.router, v2.router, v2.infer_router, shm.router, render.router, ops.router):
         app.include_router(router)
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(HTTPException, _http_error)

@@ -1,8 +1,9 @@
 """The v1 wire codec: msgpack or JSON bodies, tensors `{"dtype", "shape", "data"}` (little-endian, C order).
 
-A tensor's bytes come from one place, `tensor_buffer`: inline msgpack bin or base64 text today; another
-source (a shared-memory region) plugs in there. Sizes are checked from the declared header before any
-array is built. This module has no FastAPI in it; the client reuses it.
+A tensor's bytes come from one place, `tensor_buffer`: inline msgpack bin, base64 text, or a range of a
+registered shared-memory region (`{"dtype", "shape", "shm": REGION, "offset": N}`, read as a view on the
+mapping). Sizes are checked from the declared header before any array is built. This module has no
+FastAPI in it; the client reuses it.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import msgpack
 import numpy as np
 
 from service.errors import ApiError, bad_request, unprocessable
+from service.shm import Lease, count
 
 MSGPACK = "application/msgpack"
 JSON = "application/json"
@@ -84,11 +86,18 @@ def array_from_buffer(field: str, dtype: np.dtype, shape: tuple[int, ...], nbyte
     """A read-only array view over `buf` once its length matches the declared header."""
     if len(buf) != nbytes:
         raise bad_request(f"{field}.data: {len(buf)} bytes, but shape {list(shape)} {dtype.name} needs {nbytes}")
-    return np.frombuffer(buf, dtype=dtype).reshape(shape)
+    arr = np.frombuffer(buf, dtype=dtype).reshape(shape)
+    arr.flags.writeable = False  # a shared-memory view must never be written by the server
+    return arr
 
 
-def tensor_buffer(field: str, tensor: dict[str, Any]) -> bytes:
-    """The raw bytes of a tensor: a msgpack bin or base64 text (the seam where shared memory joins)."""
+def tensor_buffer(field: str, tensor: dict[str, Any], nbytes: int, shm: Lease | None = None) -> bytes | memoryview:
+    """The raw bytes of a tensor: a msgpack bin, base64 text, or `nbytes` at `offset` of region `shm` (a view)."""
+    if "shm" in tensor:
+        if "data" in tensor:
+            raise bad_request(f"{field}: give data or shm, not both")
+        offset = count(f"{field}.offset", tensor.get("offset", 0), 0)
+        return (shm or Lease(None)).view(f"{field}.shm", tensor["shm"], offset, nbytes)
     data = tensor.get("data")
     if isinstance(data, (bytes, bytearray)):
         return data
@@ -111,24 +120,25 @@ def array_from_list(field: str, values: list) -> np.ndarray:
     return arr.astype(LIST_DTYPE, copy=False)
 
 
-def decode_tensor(field: str, tensor: object, max_bytes: int) -> np.ndarray:
-    """One wire tensor -> numpy: a typed `{"dtype", "shape", "data"}` map or a nested list of numbers."""
+def decode_tensor(field: str, tensor: object, max_bytes: int, shm: Lease | None = None) -> np.ndarray:
+    """One wire tensor -> numpy: a typed `{"dtype", "shape", "data" | "shm"}` map or a nested list of numbers."""
     if isinstance(tensor, list):
         return array_from_list(field, tensor)
     if not isinstance(tensor, dict):
         raise bad_request(f"{field}: expected a tensor map {{dtype, shape, data}} or a nested list, got {type(tensor).__name__}")
-    missing = [k for k in ("dtype", "shape", "data") if k not in tensor]
+    missing = [k for k in ("dtype", "shape", "shm" if "shm" in tensor else "data") if k not in tensor]
     if missing:
         raise bad_request(f"{field}: tensor map lacks {', '.join(missing)}")
-    dtype, shape, nbytes = checked_nbytes(field, tensor["dtype"], tensor["shape"], max_bytes)
-    return array_from_buffer(field, dtype, shape, nbytes, tensor_buffer(field, tensor))
+    limit = max_bytes if "shm" not in tensor else 1 << 62  # a region bounds what is read from it, not the body limit
+    dtype, shape, nbytes = checked_nbytes(field, tensor["dtype"], tensor["shape"], limit)
+    return array_from_buffer(field, dtype, shape, nbytes, tensor_buffer(field, tensor, nbytes, shm))
 
 
-def decode_inputs(inputs: object, max_bytes: int) -> dict[str, np.ndarray]:
-    """The request's `inputs` map -> arrays by name."""
+def decode_inputs(inputs: object, max_bytes: int, shm: Lease | None = None) -> dict[str, np.ndarray]:
+    """The request's `inputs` map -> arrays by name (shared-memory inputs read through the request's lease)."""
     if not isinstance(inputs, dict) or not inputs:
         raise bad_request("inputs: expected a non-empty map of input name -> tensor")
-    return {str(name): decode_tensor(f"inputs.{name}", tensor, max_bytes) for name, tensor in inputs.items()}
+    return {str(name): decode_tensor(f"inputs.{name}", tensor, max_bytes, shm) for name, tensor in inputs.items()}
 
 
 def encode_tensor(array: np.ndarray, fmt: str) -> dict[str, Any]:

@@ -2,12 +2,13 @@
 
 A request body is a JSON header, optionally followed by the inputs' raw bytes; the header's length then
 comes in `Inference-Header-Content-Length`. Responses are built the same way, so `tritonclient.http`
-reads them unchanged.
+reads them unchanged. With the system shared-memory extension an input (or a requested output) names a
+registered region, offset and byte size instead of carrying data (`service.shm`).
 """
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -15,6 +16,7 @@ import numpy as np
 from service import codec
 from service.engine import TensorSpec
 from service.errors import bad_request, unprocessable
+from service.shm import Lease, count
 
 V2_TO_NUMPY = {"FP32": "float32", "FP16": "float16", "UINT8": "uint8", "INT64": "int64"}
 NUMPY_TO_V2 = {v: k for k, v in V2_TO_NUMPY.items()}
@@ -31,6 +33,21 @@ class InferRequest:
     parameters: dict[str, Any]
     outputs: dict[str, bool] | None  # name -> binary, None: all default outputs
     binary_default: bool
+    placed: dict[str, ShmRange] = field(default_factory=dict)  # outputs to write into shared memory
+
+
+@dataclass(frozen=True)
+class ShmRange:
+    """`byte_size` bytes at `offset` of the registered region `region` (from a tensor's parameters)."""
+
+    region: object
+    offset: int
+    byte_size: int
+
+    @classmethod
+    def parse(cls, field: str, params: dict[str, Any]) -> ShmRange:
+        return cls(params["shared_memory_region"], count(f"{field}.shared_memory_offset", params.get("shared_memory_offset", 0), 0),
+                   count(f"{field}.shared_memory_byte_size", params.get("shared_memory_byte_size"), 0))
 
 
 def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], memoryview]:
@@ -50,7 +67,7 @@ def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], mem
     return header, memoryview(body)[split:]
 
 
-def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: int) -> tuple[str, np.ndarray, int]:
+def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: int, shm: Lease | None) -> tuple[str, np.ndarray, int]:
     """One input of the header -> (name, array, new offset into the binary tail)."""
     if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
         raise bad_request(f"inputs[{index}]: expected an object with name, shape, datatype")
@@ -59,12 +76,17 @@ def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: i
     datatype = spec.get("datatype")
     if datatype not in V2_TO_NUMPY:
         raise unprocessable(f"{field}.datatype: expected one of {', '.join(V2_TO_NUMPY)}, got {datatype!r}")
-    dtype, shape, nbytes = codec.checked_nbytes(field, V2_TO_NUMPY[datatype], spec.get("shape"), max_bytes)
     params = spec.get("parameters") or {}
     if not isinstance(params, dict):
         raise bad_request(f"{field}.parameters: expected an object")
-    if "shared_memory_region" in params:
-        raise bad_request(f"{field}.parameters.shared_memory_region: shared memory is not enabled on this server")
+    in_shm = "shared_memory_region" in params
+    dtype, shape, nbytes = codec.checked_nbytes(field, V2_TO_NUMPY[datatype], spec.get("shape"), 1 << 62 if in_shm else max_bytes)
+    if in_shm:  # a view on the region: no bytes in the body
+        where = ShmRange.parse(f"{field}.parameters", params)
+        if where.byte_size != nbytes:
+            raise bad_request(f"{field}.parameters.shared_memory_byte_size: {where.byte_size} bytes, but shape {list(shape)} {datatype} needs {nbytes}")
+        view = (shm or Lease(None)).view(f"{field}.parameters.shared_memory_region", where.region, where.offset, nbytes)
+        return name, codec.array_from_buffer(field, dtype, shape, nbytes, view), offset
     if "binary_data_size" in params:
         size = params["binary_data_size"]
         if not isinstance(size, int) or isinstance(size, bool) or size < 0 or offset + size > len(tail):
@@ -82,15 +104,15 @@ def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: i
     return name, flat.reshape(shape), offset
 
 
-def parse_infer(body: bytes, header_length: str | None, max_bytes: int) -> InferRequest:
-    """A V2 infer body (JSON header + binary tail) -> arrays and parameters, every size checked."""
+def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lease | None = None) -> InferRequest:
+    """A V2 infer body (JSON header + binary tail) -> arrays and parameters, every size checked; shared-memory inputs via `shm`."""
     header, tail = _header(body, header_length)
     inputs = header.get("inputs")
     if not isinstance(inputs, list) or not inputs:
         raise bad_request("inputs: expected a non-empty list")
     arrays, offset = {}, 0
     for i, spec in enumerate(inputs):
-        name, array, offset = _input(i, spec, tail, offset, max_bytes)
+        name, array, offset = _input(i, spec, tail, offset, max_bytes, shm)
         if name in arrays:
             raise bad_request(f"inputs.{name}: given twice")
         arrays[name] = array
@@ -101,29 +123,47 @@ def parse_infer(body: bytes, header_length: str | None, max_bytes: int) -> Infer
         raise bad_request("parameters: expected an object")
     binary_default = bool(parameters.get("binary_data_output", False))
     model_params = {k: v for k, v in parameters.items() if k not in RESERVED and not k.startswith("triton_")}
-    return InferRequest(header.get("id"), arrays, model_params, _outputs(header.get("outputs"), binary_default), binary_default)
+    outputs, placed = _outputs(header.get("outputs"), binary_default)
+    return InferRequest(header.get("id"), arrays, model_params, outputs, binary_default, placed)
 
 
-def _outputs(outputs: object, binary_default: bool) -> dict[str, bool] | None:
-    """The requested outputs, each with whether it travels as binary."""
+def _outputs(outputs: object, binary_default: bool) -> tuple[dict[str, bool] | None, dict[str, ShmRange]]:
+    """The requested outputs, each with whether it travels as binary, and those to place in shared memory."""
     if outputs is None:
-        return None
+        return None, {}
     if not isinstance(outputs, list) or not all(isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs):
         raise bad_request("outputs: expected a list of objects with a name")
-    return {o["name"]: bool((o.get("parameters") or {}).get("binary_data", binary_default)) for o in outputs}
+    params = {o["name"]: o.get("parameters") or {} for o in outputs}
+    if not all(isinstance(p, dict) for p in params.values()):
+        raise bad_request("outputs: parameters must be objects")
+    placed = {n: ShmRange.parse(f"outputs.{n}.parameters", p) for n, p in params.items() if "shared_memory_region" in p}
+    return {n: bool(p.get("binary_data", binary_default)) for n, p in params.items()}, placed
 
 
-def build_infer_response(model: str, request: InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float]) -> tuple[bytes, int | None]:
-    """The response body and its JSON header length (None when no output is binary)."""
+def _place(name: str, arr: np.ndarray, where: ShmRange, shm: Lease | None) -> dict[str, Any]:
+    """Write one output into its region (checked against the requested size); its header parameters."""
+    field = f"outputs.{name}.parameters"
+    if arr.nbytes > where.byte_size:
+        raise bad_request(f"{field}.shared_memory_byte_size: {where.byte_size} bytes, but the output {list(arr.shape)} {NUMPY_TO_V2[arr.dtype.name]} needs {arr.nbytes}")
+    view = (shm or Lease(None)).view(f"{field}.shared_memory_region", where.region, where.offset, arr.nbytes, write=True)
+    np.frombuffer(view, dtype=arr.dtype).reshape(arr.shape)[...] = arr
+    placed = {"shared_memory_region": where.region, "shared_memory_byte_size": arr.nbytes}
+    return placed | ({"shared_memory_offset": where.offset} if where.offset else {})
+
+
+def build_infer_response(model: str, request: InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float],
+                         shm: Lease | None = None) -> tuple[bytes, int | None]:
+    """The response body and its JSON header length (None when no output is binary); placed outputs written to their regions."""
     binary = request.outputs or {}
     header_outputs, tails = [], []
     for name, array in arrays.items():
         arr = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
         out: dict[str, Any] = {"name": name, "datatype": NUMPY_TO_V2[arr.dtype.name], "shape": list(arr.shape)}
-        if binary.get(name, request.binary_default):
-            data = arr.tobytes()
-            out["parameters"] = {"binary_data_size": len(data)}
-            tails.append(data)
+        if name in request.placed:
+            out["parameters"] = _place(name, arr, request.placed[name], shm)
+        elif binary.get(name, request.binary_default):
+            out["parameters"] = {"binary_data_size": arr.nbytes}
+            tails.append(memoryview(arr.reshape(-1)).cast("B"))  # no copy until the one join below
         else:
             out["data"] = arr.reshape(-1).tolist()
         header_outputs.append(out)
@@ -131,7 +171,7 @@ def build_infer_response(model: str, request: InferRequest, arrays: dict[str, np
     if request.id is not None:
         reply["id"] = request.id
     head = json.dumps(reply, separators=(",", ":")).encode()
-    return (head + b"".join(tails), len(head)) if tails else (head, None)
+    return (b"".join([head, *tails]), len(head)) if tails else (head, None)
 
 
 def tensor_metadata(spec: TensorSpec) -> dict[str, Any]:

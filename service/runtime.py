@@ -15,6 +15,7 @@ from service.errors import ApiError, overloaded
 from service.metrics import Metrics
 from service.model_api import ModelAPI, Params
 from service.settings import Settings
+from service.shm import Lease, Registry
 
 log = logging.getLogger("plans.runtime")
 
@@ -56,6 +57,7 @@ class Runtime:
         self.metrics = Metrics(settings.models, settings.stats_window_s)
         self.models: dict[str, Served] = {}
         self.ready = False
+        self.shm = Registry() if settings.shared_memory else None  # system shared-memory regions, by name
 
     async def start(self) -> None:
         """Load and warm the engines (in a thread: the loop keeps answering health checks), then go ready."""
@@ -75,6 +77,12 @@ class Runtime:
         self.ready = False
         for served in self.models.values():
             await served.batcher.stop()
+        if self.shm is not None:
+            self.shm.close()
+
+    def lease(self) -> Lease:
+        """What a request holds on the shared-memory regions it names, until its response is built."""
+        return Lease(self.shm)
 
     @property
     def provider(self) -> str:

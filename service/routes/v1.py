@@ -12,13 +12,13 @@ router = APIRouter(tags=["v1"], dependencies=Authorized)
 @router.post("/v1/models/{model}/predict", response_class=Response, openapi_extra=V1_BODY)
 async def predict(model: str, request: Request, runtime: RuntimeDep) -> Response:
     """Run the model on the body's `inputs` with its `parameters`."""
-    with runtime.track(model) as outcome:
+    with runtime.track(model) as outcome, runtime.lease() as lease:
         served = runtime.served(model)
         fmt = codec.body_format(request.headers.get("content-type"))
         out_fmt = codec.response_format(request.headers.get("accept"), fmt)
         body = codec.load_body(await read_body(request, runtime.settings.max_body_bytes), fmt)
         inputs, parameters = codec.request_parts(body)
-        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes)
+        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes, lease)
         params, answer = await runtime.infer(served, arrays, parameters, outcome)
         outputs = served.api.encode(answer.arrays, params)
         batch = next(iter(answer.arrays.values())).shape[0]

@@ -14,9 +14,10 @@ infer_router = APIRouter(tags=["v2"], dependencies=Authorized)
 
 
 @router.get("/v2")
-async def server_metadata() -> dict[str, object]:
+async def server_metadata(runtime: RuntimeDep) -> dict[str, object]:
     """Server name, version and the protocol extensions served."""
-    return {"name": "plans", "version": version("plans"), "extensions": ["binary_tensor_data", "parameters"]}
+    extensions = ["binary_tensor_data", "parameters"] + (["system_shared_memory"] if runtime.shm is not None else [])
+    return {"name": "plans", "version": version("plans"), "extensions": extensions}
 
 
 @router.get("/v2/health/live")
@@ -55,18 +56,18 @@ async def model_ready(model: str, runtime: RuntimeDep) -> Response:
 @infer_router.post("/v2/models/{model}/infer", response_class=Response, openapi_extra=V2_BODY)
 async def infer(model: str, request: Request, runtime: RuntimeDep) -> Response:
     """Inputs as JSON data or binary tails; `lambda`, `cost_source`, `output_dtype` as request parameters."""
-    with runtime.track(model) as outcome:
+    with runtime.track(model) as outcome, runtime.lease() as lease:
         served = runtime.served(model)
         if request.headers.get("content-encoding", "identity") != "identity":
             raise ApiError(415, f"Content-Encoding: {request.headers['content-encoding']} is not supported; send the body uncompressed")
         body = await read_body(request, runtime.settings.max_body_bytes)
-        parsed = kserve.parse_infer(body, request.headers.get(kserve.HEADER_LENGTH), runtime.settings.max_body_bytes)
+        parsed = kserve.parse_infer(body, request.headers.get(kserve.HEADER_LENGTH), runtime.settings.max_body_bytes, lease)
         parameters = dict(parsed.parameters)
         if parsed.outputs is not None:
             parameters["outputs"] = list(parsed.outputs)
         params, answer = await runtime.infer(served, parsed.arrays, parameters, outcome)
         arrays = served.api.encode(answer.arrays, params)
-        content, header_length = kserve.build_infer_response(model, parsed, arrays, outcome.timing())
+        content, header_length = kserve.build_infer_response(model, parsed, arrays, outcome.timing(), lease)
         headers = {"Server-Timing": outcome.server_timing()}
         if header_length is None:
             return Response(content, media_type="application/json", headers=headers)

@@ -56,7 +56,7 @@ def load_body(body: bytes, fmt: str) -> dict[str, Any]:
 
 def request_parts(body: dict[str, Any]) -> tuple[object, object]:
     """A v1 request's `inputs` and `parameters`; any other top-level key is a 400."""
-    extra = sorted(set(body) - {"inputs", "parameters"})
+    extra = sorted(map(str, set(body) - {"inputs", "parameters"}))  # msgpack keys may be bytes too
     if extra:
         raise bad_request(f"body.{extra[0]}: unknown key; a request has 'inputs' and optional 'parameters'")
     return body.get("inputs"), body.get("parameters")
@@ -76,10 +76,10 @@ def checked_nbytes(field: str, dtype: object, shape: object, max_bytes: int) -> 
     if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
         raise bad_request(f"{field}.shape: dimensions must be non-negative integers, got {list(shape)}")
     wire = WIRE_DTYPES[dtype]
-    nbytes = wire.itemsize * int(np.prod(shape, dtype=object)) if shape else wire.itemsize  # Python ints: no overflow
-    if nbytes > max_bytes:
-        raise ApiError(413, f"{field}.shape: {list(shape)} {dtype} declares {nbytes} bytes, over the limit of {max_bytes}")
-    return wire, tuple(shape), nbytes
+    extent = wire.itemsize * int(np.prod([max(d, 1) for d in shape], dtype=object))  # Python ints: no overflow; a 0 dim hides no absurd other
+    if extent > max_bytes:
+        raise ApiError(413, f"{field}.shape: {list(shape)} {dtype} declares up to {extent} bytes, over the limit of {max_bytes}")
+    return wire, tuple(shape), wire.itemsize * int(np.prod(shape, dtype=object))
 
 
 def array_from_buffer(field: str, dtype: np.dtype, shape: tuple[int, ...], nbytes: int, buf: bytes | memoryview) -> np.ndarray:

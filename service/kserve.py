@@ -74,7 +74,7 @@ def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: i
     name = spec["name"]
     field = f"inputs.{name}"
     datatype = spec.get("datatype")
-    if datatype not in V2_TO_NUMPY:
+    if not isinstance(datatype, str) or datatype not in V2_TO_NUMPY:
         raise unprocessable(f"{field}.datatype: expected one of {', '.join(V2_TO_NUMPY)}, got {datatype!r}")
     params = spec.get("parameters") or {}
     if not isinstance(params, dict):

@@ -29,6 +29,7 @@ PARAMETERS = ("lambda", "cost_source", "outputs", "output_dtype")
 OUTPUT_DTYPES = ("float32", "float16")
 HIDDEN_BY_DEFAULT = ("cost_logits",)
 MAX_SEMANTIC = 4096  # the export's largest semantic raster side
+F32_MAX = float(np.finfo(np.float32).max)  # lambda travels to the graph as float32
 METRIC_OUTPUT = "cost_map"  # always computed: the per-channel mean cost metric reads it
 
 
@@ -105,17 +106,17 @@ class ModelAPI:
             parameters = {}
         if not isinstance(parameters, dict):
             raise bad_request(f"parameters: expected a map, got {type(parameters).__name__}")
-        unknown = sorted(set(parameters) - set(PARAMETERS))
+        unknown = sorted(map(str, set(parameters) - set(PARAMETERS)))  # msgpack keys may be bytes too
         if unknown:
             raise bad_request(f"parameters.{unknown[0]}: unknown parameter; expected some of {', '.join(PARAMETERS)}")
         source = parameters.get("cost_source", "learned")
-        if source not in self.sources:
+        if not isinstance(source, str) or source not in self.sources:
             raise bad_request(f"parameters.cost_source: {self.name} serves {', '.join(self.sources)}, got {source!r}")
         engine = self.engines[self.sources[source]]
         lam = parameters.get("lambda", 1.0)
         if "lambda" in parameters and "lam" not in engine.inputs:
             raise bad_request(f"parameters.lambda: {self.name} has no reward fusion to weight")
-        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not np.isfinite(lam):
+        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not abs(lam) <= F32_MAX:  # exact for big ints, False for NaN
             raise bad_request(f"parameters.lambda: expected a finite number, got {lam!r}")
         outputs = parameters.get("outputs")
         if outputs is None:

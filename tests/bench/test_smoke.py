@@ -20,7 +20,7 @@ def test_latency_smoke_has_every_path_and_checks_outputs(tiny_wote, tmp_path):
     opts = latency.Options(presets=("wote",), batches=(1, 2), budget=QUICK, tiny=True, out=tmp_path)
     result = latency.run(opts)  # the service paths assert their outputs equal in-process ORT's
     paths = {(r["batch"], r["path"]) for r in result["rows"] if "median_ms" in r}
-    want = {"torch eager", "ort disable", "ort basic", "ort extended", "ort all", "ort fp16", "service msgpack", "service json", "service v2"}
+    want = {"torch eager", "ort disable", "ort basic", "ort extended", "ort all", "ort fp16", *(f"service {t}" for t in opts.transports)}
     assert paths == {(b, p) for b in (1, 2) for p in want}
     assert all(r["ratio_to_ort"] == 1.0 for r in result["rows"] if r["path"] == latency.BASELINE)
     assert result["floor"]["wote"]["flops_per_sample"] > 0

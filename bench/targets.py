@@ -25,14 +25,16 @@ def latency_targets(lat: dict) -> list[dict]:
         out.append({"target": "ONNX Runtime (all) >= 1.5x faster than torch eager, B=1", "measured": torch["median_ms"] / ort["median_ms"],
                     "goal": ">= 1.5", "met": torch["median_ms"] / ort["median_ms"] >= 1.5,
                     "detail": f"torch {torch['median_ms']:.2f} ms, ORT {ort['median_ms']:.2f} ms", "command": lat["command"]})
-    goals = {"msgpack": 1.5, "msgpack-fp16": 1.35, "shm": 1.15}  # issues 6 and 9; other transports are listed without a goal
+    goals = {("wote", "msgpack"): 1.5, ("wote", "msgpack-fp16"): 1.35, ("wote", "shm"): 1.15, ("resworld", "shm"): 1.1}  # issues 6 and 9
     for r in rows:
-        if r["preset"] == PRESET and r["batch"] == 1 and r["path"].startswith("service ") and "median_ms" in r:
-            t = r["path"].removeprefix("service ")
-            goal = goals.get(t)
-            out.append({"target": f"service p50 over {t}, B=1, / in-process ORT", "measured": r["ratio_to_ort"],
+        t = r["path"].removeprefix("service ")
+        listed = r["preset"] == PRESET or (r["preset"], t) in goals
+        if listed and r["batch"] == 1 and r["path"].startswith("service ") and "median_ms" in r:
+            goal = goals.get((r["preset"], t))
+            base = _cell(rows, preset=r["preset"], batch=1, path="ort all")
+            out.append({"target": f"{r['preset']} service p50 over {t}, B=1, / in-process ORT", "measured": r["ratio_to_ort"],
                         "goal": f"<= {goal}" if goal else "-", "met": (r["ratio_to_ort"] <= goal) if goal else None,
-                        "detail": f"{r['median_ms']:.2f} ms vs {ort['median_ms']:.2f} ms", "command": lat["command"]})
+                        "detail": f"{r['median_ms']:.2f} ms vs {base['median_ms']:.2f} ms", "command": lat["command"]})
     return out
 
 

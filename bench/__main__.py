@@ -1,4 +1,4 @@
-"""`plans-bench latency | load | peers`: measure, print the table, write JSON + markdown + PNG to --out;
+"""`plans-bench latency | load | peers | soak`: measure, print the table, write JSON + markdown + PNG to --out;
 `plans-bench targets`: the headline (each target's measured ratio) from the latest results, as out/README.md."""
 from __future__ import annotations
 
@@ -67,6 +67,14 @@ def parser() -> argparse.ArgumentParser:
     prof.add_argument("--seconds", type=float, default=10.0)
     prof.add_argument("--service-env", action="append", default=[], metavar="PLANS_X=V")
 
+    soak = sub.add_parser("soak", parents=[common], help="N clients for minutes: throughput, p99, errors and the server's RSS over time")
+    soak.add_argument("--preset", default="wote")
+    soak.add_argument("--connections", type=int, default=32)
+    soak.add_argument("--duration", type=float, default=300.0, help="seconds in all")
+    soak.add_argument("--slice", type=float, default=10.0, help="seconds per wrk run (one row of the table)")
+    soak.add_argument("--transport", default="msgpack", choices=("msgpack", "json", "v2"))
+    soak.add_argument("--service-env", action="append", default=[], metavar="PLANS_X=V")
+
     sub.add_parser("targets", parents=[common], help="the headline: each target's measured ratio, from the latest results")
     return p
 
@@ -98,6 +106,16 @@ def main(argv: list[str] | None = None) -> None:
                                tiny=args.tiny, out=args.out, command=command, name=args.name or "profile")
         profile.run(opts)
         print((args.out / f"{opts.name}.md").read_text())
+    elif args.bench == "soak":
+        from bench import soak
+
+        out = args.out if args.out != Path("bench/results") else soak.Options.out
+        opts = soak.Options(preset=args.preset, connections=args.connections, duration_s=args.duration, slice_s=args.slice, transport=args.transport,
+                            service_env=env_pairs(args.service_env), tiny=args.tiny, out=out, command=command, name=args.name or "soak")
+        result = soak.run(opts)
+        print((out / f"{opts.name}.md").read_text())
+        if not result["passed"]:
+            raise SystemExit(1)
     elif args.bench == "targets":
         from bench import targets
 

@@ -39,7 +39,7 @@ def parser() -> argparse.ArgumentParser:
     lat = sub.add_parser("latency", parents=[common], help="per-call latency of every path, per preset and batch")
     lat.add_argument("--presets", default="wote,resworld")
     lat.add_argument("--batches", type=ints, default=(1, 4, 16))
-    lat.add_argument("--transports", default="msgpack,json,v2", help="service wire formats (see bench.wire.TRANSPORTS)")
+    lat.add_argument("--transports", default="msgpack,msgpack-fp16,shm,shm-copy,json,v2", help="service wire formats (see bench.wire.TRANSPORTS)")
     lat.add_argument("--iters", type=int, default=200, help="at most this many timed calls per cell")
     lat.add_argument("--seconds", type=float, default=5.0, help="at most this long per cell (at least 3 calls)")
     lat.add_argument("--max-request-mb", type=float, default=700.0)

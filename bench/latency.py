@@ -21,7 +21,7 @@ BASELINE = "ort all"
 class Options:
     presets: tuple[str, ...] = ("wote", "resworld")
     batches: tuple[int, ...] = (1, 4, 16)
-    transports: tuple[str, ...] = ("msgpack", "json", "v2")
+    transports: tuple[str, ...] = ("msgpack", "msgpack-fp16", "shm", "shm-copy", "json", "v2")
     budget: Budget = field(default_factory=Budget)
     tiny: bool = False
     max_request_mb: float = 700.0  # larger requests are skipped (and say so): memory on a 24 GiB machine
@@ -61,7 +61,8 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
     rows = []
     reference = Engine(bm.onnx_path)
     outputs = [n for n in reference.outputs if n not in wire.HIDDEN]
-    with server.service(bm.root, [bm.cfg.name], log_dir / f"service-{bm.cfg.name}.log", opts.service_env) as srv:
+    shm = {"PLANS_SHARED_MEMORY": "true"} if set(opts.transports) & set(wire.SHM_TRANSPORTS) else {}
+    with server.service(bm.root, [bm.cfg.name], log_dir / f"service-{bm.cfg.name}.log", {**shm, **opts.service_env}) as srv:
         for batch in opts.batches:
             feeds = graphs.feeds(bm, batch)
             want = reference.run(feeds, outputs)
@@ -73,8 +74,9 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
                     continue
                 call = wire.TRANSPORTS[transport](srv.url, bm.cfg.name, outputs)
                 got = call(feeds)
+                expect = reference.run(call.seen(feeds), outputs) if hasattr(call, "seen") else want  # fp16: the rounded inputs
                 for n in outputs:
-                    np.testing.assert_allclose(got[n], want[n], rtol=1e-4, atol=1e-5, err_msg=f"{path} {n}")
+                    np.testing.assert_allclose(got[n], expect[n], rtol=getattr(call, "rtol", 1e-4), atol=getattr(call, "atol", 1e-5), err_msg=f"{path} {n}")
                 timings: list[dict[str, float]] = []
 
                 def once() -> None:

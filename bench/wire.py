@@ -18,7 +18,7 @@ from tritonclient.utils import np_to_triton_dtype
 
 from bench.loadgen import Body
 from service import codec
-from service.client import request_body
+from service.client import Client, request_body
 
 HIDDEN = ("cost_logits",)  # the service's default outputs are all the others
 V2_HEADER = "Inference-Header-Content-Length"
@@ -131,4 +131,61 @@ class V2Caller:
         self.client.close()
 
 
-TRANSPORTS: dict[str, type] = {"msgpack": V1Caller, "json": JsonCaller, "v2": V2Caller}
+class Fp16Caller(V1Caller):
+    """v1 msgpack with fp16 on the wire both ways: `bev` as float16 (a planner whose features are fp16 already:
+    converted once per feeds, outside the timed call) and `output_dtype=float16`."""
+
+    rtol, atol = 2e-3, 2e-3  # float16 outputs of the same (fp16-rounded) inputs
+
+    def __init__(self, url: str, model: str, outputs: list[str]) -> None:
+        super().__init__(url, model, outputs)
+        self._half: tuple[int, np.ndarray] | None = None
+
+    @staticmethod
+    def seen(feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """What the graph computes on: bev rounded to float16 and widened back."""
+        return {**feeds, "bev": feeds["bev"].astype(np.float16).astype(np.float32)}
+
+    def body(self, feeds: dict[str, np.ndarray]) -> Body:
+        if self._half is None or self._half[0] != id(feeds["bev"]):
+            self._half = (id(feeds["bev"]), feeds["bev"].astype(np.float16))
+        inputs, params = split_feeds({**feeds, "bev": self._half[1]})
+        kwargs = {**inputs, "output_dtype": "float16", **({"lam": params["lambda"]} if params else {})}
+        return Body(request_body(kwargs), codec.MSGPACK, samples=batch_of(feeds))
+
+
+class ShmCaller(V1Caller):
+    """v1 msgpack whose inputs lie in a shared-memory region (`service.client`'s helper) and travel as references;
+    outputs come back as msgpack. `shm`: a planner that writes its features straight into the region (placed
+    once per feeds, outside the timed call); `shm-copy`: the feeds copied into the region on every call."""
+
+    copy_each_call = False
+
+    def __init__(self, url: str, model: str, outputs: list[str]) -> None:
+        super().__init__(url, model, outputs)
+        self.client, self.region = Client(url), None
+        self._placed: tuple[int, dict] | None = None
+
+    def body(self, feeds: dict[str, np.ndarray]) -> Body:
+        inputs, params = split_feeds(feeds)
+        if self.region is None:
+            self.region = self.client.shared_memory(f"bench-{id(self):x}", sum(a.nbytes + 64 for a in inputs.values()))
+        if self.copy_each_call or self._placed is None or self._placed[0] != id(feeds):
+            self._placed = (id(feeds), self.region.place(**inputs))
+        kwargs = {**self._placed[1], **({"lam": params["lambda"]} if params else {})}
+        return Body(request_body(kwargs), codec.MSGPACK, samples=batch_of(feeds))
+
+    def close(self) -> None:
+        if self.region is not None:
+            self.region.close()
+        self.client.close()
+        super().close()
+
+
+class ShmCopyCaller(ShmCaller):
+    copy_each_call = True
+
+
+TRANSPORTS: dict[str, type] = {"msgpack": V1Caller, "json": JsonCaller, "v2": V2Caller, "msgpack-fp16": Fp16Caller, "shm": ShmCaller,
+                               "shm-copy": ShmCopyCaller}
+SHM_TRANSPORTS = ("shm", "shm-copy")  # need the server's PLANS_SHARED_MEMORY=true

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import math
 from typing import Any
 
 import msgpack
@@ -76,10 +77,10 @@ def checked_nbytes(field: str, dtype: object, shape: object, max_bytes: int) -> 
     if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
         raise bad_request(f"{field}.shape: dimensions must be non-negative integers, got {list(shape)}")
     wire = WIRE_DTYPES[dtype]
-    extent = wire.itemsize * int(np.prod([max(d, 1) for d in shape], dtype=object))  # Python ints: no overflow; a 0 dim hides no absurd other
+    extent = wire.itemsize * math.prod(max(d, 1) for d in shape)  # Python ints: no overflow; a 0 dim hides no absurd other
     if extent > max_bytes:
         raise ApiError(413, f"{field}.shape: {list(shape)} {dtype} declares up to {extent} bytes, over the limit of {max_bytes}")
-    return wire, tuple(shape), wire.itemsize * int(np.prod(shape, dtype=object))
+    return wire, tuple(shape), wire.itemsize * math.prod(shape)
 
 
 def array_from_buffer(field: str, dtype: np.dtype, shape: tuple[int, ...], nbytes: int, buf: bytes | memoryview) -> np.ndarray:

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from export.manifest import MANIFEST, verify
+from service.convert import all_finite, cast
 from service.engine import Engine, TensorSpec
 from service.errors import bad_request, unprocessable
 from service.settings import Settings
@@ -172,7 +173,7 @@ class ModelAPI:
         for axis, (low, high, what) in self.dim_limits.get(name, {}).items():
             if not low <= arr.shape[axis] <= high:
                 raise unprocessable(f"{field_}: {what} {arr.shape[axis]} (axis {axis}), expected {low} to {high}")
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        if arr.dtype.kind == "f" and not all_finite(arr):
             raise unprocessable(f"{field_}: contains NaN or Inf")
         return arr
 
@@ -183,7 +184,7 @@ class ModelAPI:
         if arr.dtype == want:
             return arr
         if spec.name == "bev" and arr.dtype == np.float16:
-            return arr.astype(np.float32)  # converted once, on arrival
+            return cast(arr, np.float32)  # converted once, on arrival
         if arr.dtype == np.float64 and want.kind == "f":
             return arr.astype(want)
         if arr.dtype == np.float64 and want.kind == "u":
@@ -241,4 +242,4 @@ class ModelAPI:
     def encode(arrays: dict[str, np.ndarray], params: Params) -> dict[str, np.ndarray]:
         """The job's requested outputs, float outputs in its output dtype."""
         want = np.dtype(params.output_dtype)
-        return {n: arrays[n].astype(want) if arrays[n].dtype.kind == "f" and arrays[n].dtype != want else arrays[n] for n in params.outputs}
+        return {n: cast(arrays[n], want) if arrays[n].dtype.kind == "f" else arrays[n] for n in params.outputs}

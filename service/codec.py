@@ -44,10 +44,22 @@ def response_format(accept: str | None, request_format: str) -> str:
     return request_format
 
 
+def unique_map(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    """A decoded map, refusing a key given twice (json and msgpack would silently keep the last)."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set = set()
+        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise bad_request(f"body: key {twice!r} given twice in one map")
+    return out
+
+
 def load_body(body: bytes, fmt: str) -> dict[str, Any]:
-    """Parse a request body into a map, or 400 naming the format."""
+    """Parse a request body into a map, or 400 naming the format (or the key given twice)."""
     try:
-        obj = msgpack.unpackb(body, raw=False) if fmt == MSGPACK else json.loads(body)
+        obj = msgpack.unpackb(body, raw=False, object_pairs_hook=unique_map) if fmt == MSGPACK else json.loads(body, object_pairs_hook=unique_map)
+    except ApiError:
+        raise
     except Exception as exc:  # msgpack and json raise several types for malformed input
         raise bad_request(f"body: not valid {'msgpack' if fmt == MSGPACK else 'JSON'} ({type(exc).__name__}: {exc})") from None
     if not isinstance(obj, dict):

@@ -3,6 +3,7 @@ Every number here is measured in the synthetic world of model.world, not on nuSc
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from model.world.scene import collisions, offroad
 STYLES = {"conservative": (0.0, 0.0), "neutral": (0.5, 0.5), "aggressive": (1.0, 1.0)}
 GOAL_AUROC, GOAL_CR_CUT, GOAL_ORDER, GOAL_DRIVABILITY = 0.95, 0.40, 0.95, 0.05
 L2_TIMES = (1.0, 2.0, 3.0)
+EXTRA_LAMBDAS = (2.0, 4.0)  # wote: fusion weights reported beside the default lambda = 1
 
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -109,6 +111,8 @@ def wote_batch(model: PlanS, b: dict[str, torch.Tensor], samples: list[WorldSamp
     for source in COST_SOURCES:
         out = model.graphs[source](b["bev"], b["ego"], style, b["anchors"], b["scores"], lam, b["semantic"])
         chosen[source], maps[source] = out.best_anchor, out.cost_map.numpy()
+    for lam_x in EXTRA_LAMBDAS:
+        chosen[f"learned, lambda={lam_x:g}"] = model.graphs["learned"](b["bev"], b["ego"], style, b["anchors"], b["scores"], lam * lam_x, b["semantic"]).best_anchor
     return maps, {name: plan_metrics(samples, _select(b["anchors"], idx), cfg.dt) for name, idx in chosen.items()}
 
 
@@ -292,8 +296,12 @@ def _fmt(v: float) -> str:
 
 def markdown(report: dict) -> str:
     """report.md: the same numbers as report.json, as tables."""
+    ckpt = report.get("checkpoint")
     lines = [f"# {report['preset']} on the synthetic world", "", f"Held-out synthetic scenes: {report['scenes']} (seed {report['seed']}), grid {report['grid'][0]}x{report['grid'][1]}. "
-             "These are not nuScenes or NAVSIM numbers.", "", "## Cost map against ground truth", "", "| source | channel | AUROC | IoU@0.5 |", "|---|---|---|---|"]
+             "These are not nuScenes or NAVSIM numbers.", ""]
+    if ckpt:
+        lines += [f"Checkpoint `{ckpt['file']}`, sha256 `{ckpt['sha256']}`.", ""]
+    lines += ["## Cost map against ground truth", "", "| source | channel | AUROC | IoU@0.5 |", "|---|---|---|---|"]
     for source, chans in report["maps"].items():
         lines += [f"| {source} | {c} | {_fmt(m['auroc'])} | {_fmt(m['iou'])} |" for c, m in chans.items()]
     lines += ["", "## Planning", ""]
@@ -307,10 +315,12 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(model: PlanS, out: Path, scenes: int, seed: int, batch_size: int, variants: dict[str, PlanS] | None = None) -> dict:
+def write_report(model: PlanS, out: Path, scenes: int, seed: int, batch_size: int, variants: dict[str, PlanS] | None = None, checkpoint: Path | None = None) -> dict:
     """Evaluate and write report.json, report.md and the figures into `out`."""
     out.mkdir(parents=True, exist_ok=True)
     report, kept = evaluate(model, scenes, seed, batch_size, variants)
+    if checkpoint is not None:
+        report["checkpoint"] = {"file": checkpoint.name, "sha256": hashlib.sha256(checkpoint.read_bytes()).hexdigest()}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown(report))
     with torch.no_grad():
@@ -338,7 +348,7 @@ def main(argv: list[str] | None = None) -> None:
     grid = {"grid_h": args.grid[0], "grid_w": args.grid[1]} if args.grid else {}
     model = load_checkpoint(args.checkpoint, **grid)
     variants = {name: load_checkpoint(path, **grid) for name, path in (v.split("=", 1) for v in args.variant)}
-    report = write_report(model, args.out, args.scenes, args.seed, args.batch_size, variants)
+    report = write_report(model, args.out, args.scenes, args.seed, args.batch_size, variants, args.checkpoint)
     print(markdown(report))
 
 

@@ -88,6 +88,7 @@ def train(
     train_grid: tuple[int, int] | None = None,
     log_path: Path | None = None,
     save_every: int = 0,
+    plan_weight: float = 1.0,
 ) -> Path:
     """Train for `steps` AdamW steps, optionally on a coarser grid of the same extent; returns the checkpoint path."""
     torch.manual_seed(seed)
@@ -100,7 +101,7 @@ def train(
     with log_path.open("w", buffering=1) as log, tqdm(range(1, steps + 1), desc=f"train {cfg.name}") as bar:
         for step in bar:
             losses = losses_for(model, next(source))
-            total = sum(losses.values())
+            total = sum(v * (plan_weight if k.startswith("plan") else 1.0) for k, v in losses.items())
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
@@ -139,6 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=1, help="data-generating processes for --data synthetic")
     parser.add_argument("--train-grid", type=int, nargs=2, metavar=("H", "W"), help="train on this grid, save for the preset's")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override, e.g. use_gate=false")
+    parser.add_argument("--plan-weight", type=float, default=1.0, help="weight of the planning loss against the cost BCE")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 avoids spinning threads on a shared machine)")
     parser.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
     parser.add_argument("--log", type=Path, help="JSON-lines training log (default OUT/<preset>_train_log.jsonl)")
@@ -146,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     overrides = dict(kv.split("=", 1) for kv in args.set)
     cfg = PRESETS[args.preset](**{k: parse_value(v) for k, v in overrides.items()})
-    path = train(cfg, args.steps, args.out, args.data, args.seed, args.batch_size, args.lr, args.workers, tuple(args.train_grid) if args.train_grid else None, args.log, args.save_every)
+    path = train(cfg, args.steps, args.out, args.data, args.seed, args.batch_size, args.lr, args.workers, tuple(args.train_grid) if args.train_grid else None, args.log, args.save_every, args.plan_weight)
     print(f"wrote {path}")
 
 

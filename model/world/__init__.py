@@ -14,7 +14,7 @@ from model.world.raster import cost_gt, future_occupancy, semantic_raster
 from model.world.scene import SPEED_RANGE, Scene, sample_scene
 
 HISTORY_LEN = 8  # L for presets that do not set history_len
-SCORE_TEMP = 1.0  # m of mean distance to the host's plan per unit of log-score
+SCORE_TEMP = 4.0  # m of mean distance to the host's plan per unit of log-score
 SCORE_NOISE = 0.2
 TRAIN_SPLIT, EVAL_SPLIT = 0, 1  # first entry of every scene's seed: training and held-out scenes never meet
 
@@ -45,9 +45,9 @@ def semantic_shape(cfg: PlanSConfig) -> tuple[int, int]:
 
 
 def native_scores(anchors: torch.Tensor, reference: torch.Tensor, g: torch.Generator) -> torch.Tensor:
-    """Imitation-like log-score r (B, A) of anchors (A, T, 2) against the host's own plans (B, T, 2), plus noise."""
+    """Imitation-like log-score r (B, A): log-softmax over anchors (A, T, 2) of closeness to the host's own plans (B, T, 2), plus noise."""
     dist = torch.linalg.vector_norm(anchors[None] - reference[:, None], dim=-1).mean(dim=-1)  # (B, A)
-    return -dist / SCORE_TEMP + SCORE_NOISE * torch.randn(dist.shape, generator=g)
+    return torch.log_softmax(-dist / SCORE_TEMP + SCORE_NOISE * torch.randn(dist.shape, generator=g), dim=1)
 
 
 class World:

@@ -53,7 +53,7 @@ def test_report_files_and_goal_entries(tmp_path, make_cfg):
     figures = ["styles.png", "anchors.png" if cfg.name == "wote" else "waypoints.png"]
     assert all((tmp_path / "rep" / f).stat().st_size > 1000 for f in figures)
     if cfg.name == "wote":
-        assert set(report["planning"]) == {"native", "learned", "rule", "residual"}
+        assert {"native", "learned", "rule", "residual", "learned, lambda=2"} <= set(report["planning"])
     else:
         assert {"both", "none", "host plan"} <= set(report["planning"])
         assert "l2_3s" in report["planning"]["both"]

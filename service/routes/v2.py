@@ -9,6 +9,7 @@ from service import kserve
 from service.deps import V2_BODY, Authorized, RuntimeDep, read_body
 from service.errors import ApiError, overloaded
 
+VERSION = version("plans")  # read once: no request touches the package metadata on disk
 router = APIRouter(tags=["v2"])
 infer_router = APIRouter(tags=["v2"], dependencies=Authorized)
 
@@ -17,7 +18,7 @@ infer_router = APIRouter(tags=["v2"], dependencies=Authorized)
 async def server_metadata(runtime: RuntimeDep) -> dict[str, object]:
     """Server name, version and the protocol extensions served."""
     extensions = ["binary_tensor_data", "parameters"] + (["system_shared_memory"] if runtime.shm is not None else [])
-    return {"name": "plans", "version": version("plans"), "extensions": extensions}
+    return {"name": "plans", "version": VERSION, "extensions": extensions}
 
 
 @router.get("/v2/health/live")

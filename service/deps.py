@@ -11,14 +11,14 @@ from service.errors import ApiError
 from service.runtime import Runtime
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:  # async: FastAPI runs a sync dependency in a worker thread
     return request.app.state.runtime
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def require_token(request: Request, runtime: RuntimeDep) -> None:
+async def require_token(request: Request, runtime: RuntimeDep) -> None:
     """401 unless `Authorization: Bearer <api_token>` matches (constant-time); no-op without a token."""
     token = runtime.settings.api_token
     if token is None:

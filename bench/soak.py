@@ -1,6 +1,7 @@
 """`plans-bench soak`: N concurrent clients (wrk, closed loop) against plans-serve on loopback for a bounded
 time, in slices; throughput, p99 and errors per slice, and the server's RSS (psutil) sampled throughout.
-It passes with zero errors and RSS growth (last slice's median over the first's) under `max_rss_growth`."""
+It passes with zero errors and RSS growth (last slice's median over the first's, after a warm-up at full
+concurrency) under `max_rss_growth`."""
 from __future__ import annotations
 
 import math
@@ -16,15 +17,13 @@ from bench import graphs, report, server, wire
 from bench.loadgen import run_wrk
 from service.engine import Engine
 
-WARMUP_S = 2.0  # a discarded wrk run before the first slice: sessions, allocator and caches settle
-
-
 @dataclass
 class Options:
     preset: str = "wote"
     connections: int = 32
     duration_s: float = 300.0
     slice_s: float = 10.0  # one wrk run per slice (whole seconds); RSS is sampled across all of them
+    warmup_s: float = 10.0  # a discarded run at full concurrency first: sessions, allocator arenas and caches settle
     rss_every_s: float = 1.0
     max_rss_growth: float = 0.10
     transport: str = "msgpack"
@@ -88,7 +87,7 @@ def run(opts: Options) -> dict:
     slices = max(1, math.ceil(opts.duration_s / opts.slice_s))
     rows = []
     with server.service(root, [opts.preset], opts.out / "logs" / f"{opts.name}.log", env) as srv:
-        run_wrk(srv.url + path, body, 4, WARMUP_S)
+        run_wrk(srv.url + path, body, opts.connections, opts.warmup_s)
         with RssSampler(srv.proc.pid, opts.rss_every_s) as rss:
             for i in range(slices):
                 t0 = time.monotonic() - rss.start

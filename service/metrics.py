@@ -24,6 +24,14 @@ class Window:
         self.batches: deque[tuple[float, int]] = deque(maxlen=WINDOW_MAXLEN)  # (t, samples)
         self.lock = threading.Lock()
 
+    def add(self, events: deque, value: float) -> None:
+        """Record one event now and drop those past the window: memory stays rate x span, not WINDOW_MAXLEN."""
+        now = time.monotonic()
+        with self.lock:
+            events.append((now, value))
+            while now - events[0][0] > self.span_s:
+                events.popleft()
+
     def summary(self, provider: str) -> dict[str, float | int | str]:
         """p50/p95/p99 ms, requests and inferences per second, mean batch size, over the window."""
         now = time.monotonic()
@@ -73,8 +81,7 @@ class Metrics:
             batch.observe(samples)
             inferences.inc(samples)
             executions.inc()
-            with window.lock:
-                window.batches.append((time.monotonic(), samples))
+            window.add(window.batches, samples)
             for answer in answers:
                 if "cost_map" in answer:
                     for means in answer["cost_map"].mean(axis=(2, 3)):  # (B, 4) -> one row per sample
@@ -92,5 +99,4 @@ class Metrics:
         self.compute.labels(model).observe(compute_s or 0.0)
         self.total.labels(model).observe(total_s)
         window = self.windows[model]
-        with window.lock:
-            window.requests.append((time.monotonic(), total_s))
+        window.add(window.requests, total_s)

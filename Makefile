@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test test-all clean bench-deps bench-latency bench-load bench-peers
+.PHONY: run test test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak
 
 $(VENV): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -22,6 +22,10 @@ test: $(VENV)
 test-all: $(VENV)
 	$(BIN)/pytest -q
 
+# The full fuzz run (SECURITY.md): schemathesis >= 500 cases over every route, hypothesis on the decoders; minutes.
+fuzz: $(VENV)
+	$(BIN)/pytest -q -s -m slow tests/reliability
+
 # Benchmarks (bench/, docs/bench.md): minutes each, not part of `make test`; results go to bench/results/.
 bench-deps: $(VENV)
 	@command -v wrk >/dev/null || { apt-get update -qq && apt-get install -y -qq wrk; }
@@ -35,6 +39,9 @@ bench-load: $(VENV) bench-deps
 
 bench-peers: $(VENV) bench-deps
 	$(BIN)/plans-bench peers
+
+bench-soak: $(VENV) bench-deps
+	$(BIN)/plans-bench soak
 
 clean:
 	rm -rf $(VENV) build *.egg-info

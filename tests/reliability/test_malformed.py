@@ -84,6 +84,7 @@ V1 = [  # id, model, body, headers, status, text the message must contain
     ("big-endian-dtype", "wote", mp(wire(ego=tensor(">f4", [2, 3], EGO.tobytes()))), MSG, 422, "inputs.ego.dtype"),
     ("bytes-top-level-key", "wote", msgpack.packb({b"extra": 1, "inputs": wire()}, use_bin_type=True), MSG, 400, "body."),
     ("parameters-not-a-map", "wote", mp(parameters=[1]), MSG, 400, "parameters"),
+    ("bytes-parameter-key", "wote", msgpack.packb({"inputs": wire(), "parameters": {b"x": 1, "lambda": 1.0}}, use_bin_type=True), MSG, 400, "parameters.b'x'"),
     ("cost-source-unhashable", "wote", mp(parameters={"cost_source": []}), MSG, 400, "parameters.cost_source"),
     ("lambda-huge-int", "wote", b'{"inputs": {"ego": [[1, 2, 3]]}, "parameters": {"lambda": 1' + b"0" * 400 + b"}}", JSN, 400, "parameters.lambda"),
     ("lambda-nan", "wote", b'{"inputs": {"ego": [[1, 2, 3]]}, "parameters": {"lambda": NaN}}', JSN, 400, "parameters.lambda"),

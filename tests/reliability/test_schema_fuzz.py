@@ -5,7 +5,6 @@ then still answers a good request exactly. `make test` runs a few cases per rout
 from __future__ import annotations
 
 import collections
-import time
 
 import httpx
 import msgpack
@@ -67,9 +66,7 @@ def fuzz_routes(url: str, schema, examples: int) -> collections.Counter:
                 error = response.json()["error"]
                 assert isinstance(error, str) and ":" in error, error  # "field: what was wrong"
 
-        t0 = time.perf_counter()
         check()
-        print(operation.label, sent[operation.label], round(time.perf_counter() - t0, 2))
     return sent
 
 

@@ -44,7 +44,6 @@ def parser() -> argparse.ArgumentParser:
     lat.add_argument("--seconds", type=float, default=5.0, help="at most this long per cell (at least 3 calls)")
     lat.add_argument("--max-request-mb", type=float, default=700.0)
     lat.add_argument("--service-env", action="append", default=[], metavar="PLANS_X=V")
-    lat.add_argument("--no-paired", action="store_true", help="skip the paired timing (each service path alternating with in-process ORT)")
 
     load = sub.add_parser("load", parents=[common], help="throughput and tail latency under load, batching on and off")
     load.add_argument("--preset", default="wote")
@@ -89,8 +88,7 @@ def main(argv: list[str] | None = None) -> None:
 
         opts = latency.Options(presets=tuple(args.presets.split(",")), batches=args.batches, transports=tuple(args.transports.split(",")),
                                budget=Budget(iters=args.iters, seconds=args.seconds), tiny=args.tiny, max_request_mb=args.max_request_mb,
-                               service_env=env_pairs(args.service_env), out=args.out, command=command, name=args.name or "latency",
-                               paired=not args.no_paired)
+                               service_env=env_pairs(args.service_env), out=args.out, command=command, name=args.name or "latency")
         latency.run(opts)
         print((args.out / f"{opts.name}.md").read_text())
     elif args.bench == "load":

@@ -10,7 +10,6 @@ import numpy as np
 import torch
 
 from bench import graphs, report, server, wire
-from bench.paired import time_paired
 from bench.floor import graph_floor
 from bench.timing import Budget, summarize, time_calls
 from service.engine import OPT_LEVELS, Engine
@@ -29,7 +28,6 @@ class Options:
     service_env: dict[str, str] = field(default_factory=dict)
     out: Path = Path("bench/results")
     command: tuple[str, ...] | None = None
-    paired: bool = True  # also time each service path alternately with in-process ORT (bench.paired): robust to a shared machine's load
     name: str = "latency"  # result files: out/<name>.{json,md,png}  # what the result files say reproduces them (default: sys.argv)
 
 
@@ -86,10 +84,9 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
                     timings.append(call.last_timing)
 
                 times = time_calls(once, opts.budget)
-                paired = time_paired(lambda: call(feeds), lambda: reference.run(feeds, outputs), opts.budget) if opts.paired else {}
                 call.close()
                 server_ms = {k: float(np.median([t[k] for t in timings if k in t])) for k in ("queue", "compute", "total") if any(k in t for t in timings)}
-                rows.append(row(bm.cfg.name, batch, path, times, flops, request_mib=mb, server_ms=server_ms or None, **paired))
+                rows.append(row(bm.cfg.name, batch, path, times, flops, request_mib=mb, server_ms=server_ms or None))
     return rows
 
 
@@ -120,7 +117,7 @@ def run(opts: Options) -> dict:
 
 def markdown(result: dict) -> str:
     cols = [("preset", "preset", ""), ("B", "batch", "d"), ("path", "path", ""), ("median ms", "median_ms", ".3f"),
-            ("p99 ms", "p99_ms", ".3f"), ("x ORT", "ratio_to_ort", ".2f"), ("x ORT paired", "paired_ratio", ".2f"), ("ms/sample", "per_sample_ms", ".3f"),
+            ("p99 ms", "p99_ms", ".3f"), ("x ORT", "ratio_to_ort", ".2f"), ("ms/sample", "per_sample_ms", ".3f"),
             ("GFLOP/s", "gflops", ".1f"), ("n", "n", "d")]
     floor_rows = [{"preset": p, **f, "mflops": f["flops_per_sample"] / 1e6, "in_mib": f["input_bytes_per_sample"] / 2**20,
                    "out_mib": f["output_bytes_per_sample"] / 2**20, "w_mib": f["weight_bytes"] / 2**20} for p, f in result["floor"].items()]

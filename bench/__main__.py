@@ -44,6 +44,7 @@ def parser() -> argparse.ArgumentParser:
     lat.add_argument("--seconds", type=float, default=5.0, help="at most this long per cell (at least 3 calls)")
     lat.add_argument("--max-request-mb", type=float, default=700.0)
     lat.add_argument("--service-env", action="append", default=[], metavar="PLANS_X=V")
+    lat.add_argument("--threads", type=int, default=0, help="intra-op threads of every ORT session, in process and in the service (0: ORT's default)")
 
     load = sub.add_parser("load", parents=[common], help="throughput and tail latency under load, batching on and off")
     load.add_argument("--preset", default="wote")
@@ -88,7 +89,8 @@ def main(argv: list[str] | None = None) -> None:
 
         opts = latency.Options(presets=tuple(args.presets.split(",")), batches=args.batches, transports=tuple(args.transports.split(",")),
                                budget=Budget(iters=args.iters, seconds=args.seconds), tiny=args.tiny, max_request_mb=args.max_request_mb,
-                               service_env=env_pairs(args.service_env), out=args.out, command=command, name=args.name or "latency")
+                               service_env=env_pairs(args.service_env), out=args.out, command=command, name=args.name or "latency",
+                               threads=args.threads)
         latency.run(opts)
         print((args.out / f"{opts.name}.md").read_text())
     elif args.bench == "load":

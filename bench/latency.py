@@ -28,6 +28,7 @@ class Options:
     service_env: dict[str, str] = field(default_factory=dict)
     out: Path = Path("bench/results")
     command: tuple[str, ...] | None = None
+    threads: int = 0  # intra-op threads of every ONNX Runtime session, in process and in the service (0: ORT's default)
     name: str = "latency"  # result files: out/<name>.{json,md,png}  # what the result files say reproduces them (default: sys.argv)
 
 
@@ -42,9 +43,9 @@ def in_process(bm: graphs.BenchModel, opts: Options, flops: float) -> list[dict]
     """torch eager, ORT at each optimisation level, ORT fp16: every batch size."""
     rows = []
     module = bm.model.graphs[bm.graph].eval()
-    engines = {f"ort {lvl}": Engine(bm.onnx_path, optimization=lvl) for lvl in OPT_LEVELS}
+    engines = {f"ort {lvl}": Engine(bm.onnx_path, optimization=lvl, threads=opts.threads) for lvl in OPT_LEVELS}
     try:
-        engines["ort fp16"] = Engine(graphs.fp16_path(bm), optimization="all")
+        engines["ort fp16"] = Engine(graphs.fp16_path(bm), optimization="all", threads=opts.threads)
     except Exception as exc:  # an fp16 kernel the CPU provider lacks: report it, keep going
         rows += [{"preset": bm.cfg.name, "batch": b, "path": "ort fp16", "skipped": f"{type(exc).__name__}: {str(exc)[:160]}"} for b in opts.batches]
     for batch in opts.batches:
@@ -59,10 +60,11 @@ def in_process(bm: graphs.BenchModel, opts: Options, flops: float) -> list[dict]
 def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir: Path) -> list[dict]:
     """The service end to end (encode, loopback HTTP, decode) over each transport; outputs checked against ORT."""
     rows = []
-    reference = Engine(bm.onnx_path)
+    reference = Engine(bm.onnx_path, threads=opts.threads)
     outputs = [n for n in reference.outputs if n not in wire.HIDDEN]
     shm = {"PLANS_SHARED_MEMORY": "true"} if set(opts.transports) & set(wire.SHM_TRANSPORTS) else {}
-    with server.service(bm.root, [bm.cfg.name], log_dir / f"service-{bm.cfg.name}.log", {**shm, **opts.service_env}) as srv:
+    env = {**shm, "PLANS_THREADS": str(opts.threads), **opts.service_env}
+    with server.service(bm.root, [bm.cfg.name], log_dir / f"service-{bm.cfg.name}.log", env) as srv:
         for batch in opts.batches:
             feeds = graphs.feeds(bm, batch)
             want = reference.run(feeds, outputs)

@@ -15,11 +15,11 @@ router = APIRouter(tags=["render"], dependencies=Authorized)
 @router.post("/v1/models/{model}/render", response_class=Response, responses={200: {"content": {"image/png": {}}}}, openapi_extra=V1_BODY)
 async def render(model: str, request: Request, runtime: RuntimeDep) -> Response:
     """Sample 0 of the request: four channel panels, anchors coloured by fused score (best in white) or the waypoints."""
-    with runtime.track(model) as outcome:
+    with runtime.track(model) as outcome, runtime.lease() as lease:
         served = runtime.served(model)
         fmt = codec.body_format(request.headers.get("content-type"))
         inputs, parameters = codec.request_parts(codec.load_body(await read_body(request, runtime.settings.max_body_bytes), fmt))
-        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes)
+        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes, lease)
         scored = "anchors" in served.api.input_specs()
         wanted = ("cost_map", "fused_scores", "best_anchor") if scored else ("cost_map", "waypoints")
         _, answer = await runtime.infer(served, arrays, parameters, outcome, outputs=wanted)

@@ -60,9 +60,9 @@ def put(memory: shared_memory.SharedMemory, arrays: dict[str, np.ndarray], offse
     return refs
 
 
-def shm_post(client: TestClient, model: str, refs: dict, parameters: dict | None = None):
+def shm_post(client: TestClient, model: str, refs: dict, parameters: dict | None = None, route: str = "predict"):
     body = msgpack.packb({"inputs": refs, "parameters": parameters or {}}, use_bin_type=True)
-    return client.post(f"/v1/models/{model}/predict", content=body, headers={"Content-Type": codec.MSGPACK})
+    return client.post(f"/v1/models/{model}/{route}", content=body, headers={"Content-Type": codec.MSGPACK})
 
 
 def register(client: TestClient, memory: shared_memory.SharedMemory, name: str | None = None, **body):
@@ -134,10 +134,13 @@ def test_v1_shm_inputs_at_an_offset_in_process(app_client, tiny, segment):
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=42)
     assert register(app_client, segment).status_code == 200
     try:
-        got = outputs_of(shm_post(app_client, "wote", put(segment, inputs, offset=4096 + 8)))
+        refs = put(segment, inputs, offset=4096 + 8)
+        got = outputs_of(shm_post(app_client, "wote", refs))
         want = outputs_of(post(app_client, "wote", inputs))
         for n in want:
             np.testing.assert_array_equal(got[n], want[n])
+        png = shm_post(app_client, "wote", refs, route="render")
+        assert png.status_code == 200 and png.content == post(app_client, "wote", inputs, route="render").content
     finally:
         app_client.post(f"/v2/systemsharedmemory/region/{segment.name}/unregister")
 

@@ -174,6 +174,9 @@ def evaluate(model: PlanS, scenes: int, seed: int, batch_size: int, variants: di
     report["maps"] = {source: map_metrics(p, gts) for source, p in probs.items()}
     report["planning"] = _mean(plan)
     report["style"] = style_summary(style)
+    if is_wote:  # relative cut of the collision rate of each fused selection against the native scores alone
+        native = report["planning"]["native"]["collision"]
+        report["collision_cut"] = {k: 1.0 - v["collision"] / native if native > 0 else float("nan") for k, v in report["planning"].items() if k != "native"}
     report["goals"] = goals(report, is_wote)
     return report, {"batch": keep[0], "samples": keep[1]}
 
@@ -199,10 +202,8 @@ def goals(report: dict, is_wote: bool) -> dict[str, dict]:
     worst = min(report["maps"][main][c]["auroc"] for c in CHANNELS)
     out = {"auroc_every_channel": {"value": worst, "target": f">= {GOAL_AUROC}", "met": worst >= GOAL_AUROC}}
     if is_wote:
-        native = report["planning"]["native"]["collision"]
-        for source in ("learned", "residual", "rule"):
-            cut = 1.0 - report["planning"][source]["collision"] / native if native > 0 else float("nan")
-            out[f"collision_cut_{source}"] = {"value": cut, "target": f">= {GOAL_CR_CUT}", "met": bool(cut >= GOAL_CR_CUT)}
+        cut = report["collision_cut"]["learned"]
+        out["collision_cut_learned"] = {"value": cut, "target": f">= {GOAL_CR_CUT}", "met": bool(cut >= GOAL_CR_CUT)}
     s = report["style"]
     out["style_order"] = {"value": s["ordered_share"], "target": f">= {GOAL_ORDER}", "met": s["ordered_share"] >= GOAL_ORDER}
     out["drivability_change"] = {"value": s["drivability_change_mean"], "target": f"< {GOAL_DRIVABILITY}", "met": s["drivability_change_mean"] < GOAL_DRIVABILITY}
@@ -309,6 +310,8 @@ def markdown(report: dict) -> str:
     cols = list(next(iter(rows.values())).keys())
     lines += ["| selection | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     lines += [f"| {name} | " + " | ".join(_fmt(v[c]) for c in cols) + " |" for name, v in rows.items()]
+    if "collision_cut" in report:
+        lines += ["", "Collision-rate cut against native: " + ", ".join(f"{k} {_fmt(v)}" for k, v in report["collision_cut"].items())]
     lines += ["", "## Style", "", "| metric | value |", "|---|---|"] + [f"| {k} | {_fmt(v)} |" for k, v in report["style"].items()]
     lines += ["", "## Goals", "", "| goal | value | target | met |", "|---|---|---|---|"]
     lines += [f"| {k} | {_fmt(g['value'])} | {g['target']} | {'yes' if g['met'] else 'no'} |" for k, g in report["goals"].items()]

@@ -12,6 +12,7 @@ from onnx import TensorProto, helper
 ONNX_TYPES = {np.dtype(np.float16): TensorProto.FLOAT16, np.dtype(np.float32): TensorProto.FLOAT}
 _sessions: dict[tuple[np.dtype, np.dtype], ort.InferenceSession] = {}
 _lock = threading.Lock()
+CHUNK = 1 << 18  # elements per pass of the finiteness check: 1 MiB of float32, within a core's L2
 
 
 def _cast_session(src: np.dtype, dst: np.dtype) -> ort.InferenceSession:
@@ -38,12 +39,14 @@ def cast(arr: np.ndarray, dtype: np.dtype | str) -> np.ndarray:
     return _cast_session(src, dst).run(None, {"x": np.ascontiguousarray(arr, dtype=src)})[0]
 
 
-def all_finite(arr: np.ndarray) -> bool:
-    """No NaN or Inf in a float array: +Inf/+NaN are the signed bit patterns >= +Inf's, -Inf/-NaN the unsigned >= -Inf's."""
-    if arr.size == 0:
-        return True
+def all_finite(arr: np.ndarray, chunk: int = CHUNK) -> bool:
+    """No NaN or Inf in a float array: +Inf/+NaN are the signed bit patterns >= +Inf's, -Inf/-NaN the unsigned >= -Inf's.
+    Both reductions run chunk by chunk, so that the second reads the chunk from cache, not memory."""
     signed, unsigned = np.dtype(f"<i{arr.dtype.itemsize}"), np.dtype(f"<u{arr.dtype.itemsize}")
     flat = np.ascontiguousarray(arr).reshape(-1)
-    pos_inf = np.array(np.inf, flat.dtype).view(signed)
-    neg_inf = np.array(-np.inf, flat.dtype).view(unsigned)
-    return bool(flat.view(signed).max() < pos_inf and flat.view(unsigned).max() < neg_inf)
+    pos_inf, neg_inf = np.array(np.inf, flat.dtype).view(signed), np.array(-np.inf, flat.dtype).view(unsigned)
+    as_signed, as_unsigned = flat.view(signed), flat.view(unsigned)
+    for start in range(0, flat.size, chunk):
+        if as_signed[start:start + chunk].max() >= pos_inf or as_unsigned[start:start + chunk].max() >= neg_inf:
+            return False
+    return True

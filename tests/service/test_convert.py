@@ -50,4 +50,5 @@ def test_all_finite_agrees_with_isfinite_on_any_bits(dtype):
         arr[2, 1] = special
         assert all_finite(arr) == bool(np.isfinite(arr).all()), special
         assert all_finite(arr[:, ::2]) == bool(np.isfinite(arr[:, ::2]).all())  # strided views too
+        assert all_finite(arr, chunk=4) == bool(np.isfinite(arr).all())  # a chunk boundary anywhere
     assert all_finite(np.zeros((0, 4), dtype))

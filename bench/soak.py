@@ -112,11 +112,13 @@ def summary(rows: list[dict], samples: list[tuple[float, int]], opts: Options) -
     first = [b for t, b in samples if t < first_end] or [samples[0][1]]
     last = [b for t, b in samples if t >= last_start] or [samples[-1][1]]
     growth = float(np.median(last)) / float(np.median(first)) - 1.0
+    late = [(t, b) for t, b in samples if t >= samples[-1][0] / 2]  # the second half: a leak keeps a slope there
+    slope = float(np.polyfit([t for t, _ in late], [b for _, b in late], 1)[0]) * 60 / 2**20 if len(late) > 2 else 0.0
     errors = sum(r["errors"] for r in rows)
     return {"total_requests": sum(r["requests"] for r in rows), "errors": errors, "rps": ok / seconds if seconds else 0.0,
             "p99_ms_worst_slice": max(r["p99_ms"] for r in rows), "p99_ms_median_slice": float(np.median([r["p99_ms"] for r in rows])),
             "rss_mib_first": float(np.median(first)) / 2**20, "rss_mib_last": float(np.median(last)) / 2**20,
-            "rss_mib_max": max(b for _, b in samples) / 2**20, "rss_growth": growth,
+            "rss_mib_max": max(b for _, b in samples) / 2**20, "rss_growth": growth, "rss_slope_mib_per_min_second_half": slope,
             "passed": errors == 0 and growth < opts.max_rss_growth, "max_rss_growth": opts.max_rss_growth}
 
 
@@ -126,7 +128,8 @@ def markdown(result: dict) -> str:
             f"({result['request_bytes']} bytes), {result['duration_s']:g} s in {len(result['rows'])} slices: {result['total_requests']} requests, "
             f"{result['rps']:.1f} req/s, {result['errors']} errors, p99 {result['p99_ms_median_slice']:.2f} ms (median slice; worst "
             f"{result['p99_ms_worst_slice']:.2f} ms), server RSS {result['rss_mib_first']:.1f} -> {result['rss_mib_last']:.1f} MiB "
-            f"({100 * result['rss_growth']:+.2f} %, limit {100 * result['max_rss_growth']:.0f} %; max {result['rss_mib_max']:.1f} MiB).")
+            f"({100 * result['rss_growth']:+.2f} %, limit {100 * result['max_rss_growth']:.0f} %; max {result['rss_mib_max']:.1f} MiB; "
+            f"{result['rss_slope_mib_per_min_second_half']:+.3f} MiB/min over the second half).")
     cols = [("slice", "slice", "d"), ("start s", "start_s", ".1f"), ("requests", "requests", "d"), ("req/s", "rps", ".1f"),
             ("p50 ms", "p50_ms", ".2f"), ("p99 ms", "p99_ms", ".2f"), ("max ms", "max_ms", ".2f"), ("errors", "errors", "d"), ("RSS MiB", "rss_mib", ".1f")]
     return head + "\n\n" + report.table(result["rows"], cols)

@@ -30,7 +30,8 @@ SIZES = [pytest.param(FAST, id="fast"), pytest.param(FULL, id="full", marks=pyte
 
 
 def fuzz(n: int) -> settings:
-    return settings(max_examples=n, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    return settings(max_examples=n, deadline=None, database=None, derandomize=n == FAST,  # `make test`: the same cases every run
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
 @pytest.fixture(scope="module")
@@ -123,28 +124,29 @@ def mutated_v1(model: str, fmt: str) -> st.SearchStrategy[bytes]:
 def v2_bodies(draw, model: str) -> tuple[bytes, str | None]:
     """A V2 body: good inputs (binary or JSON) mixed with fuzzed specs, sizes that may disagree, any header length."""
     specs, tails = [], []
+    clean = draw(st.integers(0, 3)) == 0  # a quarter of the cases: the good request as it is
     for name, arr in make_inputs(TINY[model], batch=2).items():
-        if draw(st.integers(0, 9)) == 0:
+        if not clean and draw(st.integers(0, 9)) == 0:
             continue
         spec = {"name": name, "shape": list(arr.shape), "datatype": kserve.NUMPY_TO_V2[arr.dtype.name]}
         if draw(st.booleans()):
             data = arr.tobytes()
-            spec["parameters"] = {"binary_data_size": len(data) + draw(st.sampled_from([0, 0, 0, -4, 4, 1]))}
+            spec["parameters"] = {"binary_data_size": len(data) + (0 if clean else draw(st.sampled_from([0, 0, 0, -4, 4, 1])))}
             tails.append(data)
         else:
             spec["data"] = arr.reshape(-1).tolist()
         specs.append(spec)
-    for _ in range(draw(st.integers(0, 2))):
+    for _ in range(0 if clean else draw(st.integers(0, 2))):
         specs.insert(draw(st.integers(0, len(specs))), draw(st.dictionaries(st.sampled_from(["name", "shape", "datatype", "data", "parameters"]), values(st.integers()), max_size=5)
                                                            | st.fixed_dictionaries({"name": st.sampled_from(["ego", "bev", "x"]), "shape": st.lists(dims(st.integers()), max_size=5),
                                                                                     "datatype": st.sampled_from([*kserve.V2_TO_NUMPY, "BYTES", "FP64"]) | values(st.integers()),
                                                                                     "parameters": st.fixed_dictionaries({"binary_data_size": dims(st.integers())}) | values(st.integers())})))
     header: dict = {"inputs": specs}
-    for key in draw(st.lists(st.sampled_from(["parameters", "outputs", "id"]), max_size=3, unique=True)):
+    for key in [] if clean else draw(st.lists(st.sampled_from(["parameters", "outputs", "id"]), max_size=3, unique=True)):
         header[key] = draw(values(st.integers()) | st.dictionaries(st.sampled_from(["lambda", "cost_source", "output_dtype", "binary_data_output", "x"]), values(st.integers()), max_size=3))
     head = json.dumps(header).encode()
-    tail = b"".join(tails) + draw(st.sampled_from([b"", b"", b"\0" * 3]))
-    length = draw(st.sampled_from([str(len(head))] * 4 + [None, "", "-1", "abc", str(len(head) + len(tail) + 1), "0"]))
+    tail = b"".join(tails) + (b"" if clean else draw(st.sampled_from([b"", b"", b"\0" * 3])))
+    length = str(len(head)) if clean else draw(st.sampled_from([str(len(head))] * 4 + [None, "", "-1", "abc", str(len(head) + len(tail) + 1), "0"]))
     return (head + tail if length != "0" else head), length
 
 

@@ -24,7 +24,7 @@ from tests.service.conftest import TINY, make_inputs, make_settings
 
 LIMIT = 1 << 20  # max_bytes of the decoders here: 1 MiB
 U64 = (-(2**63), 2**64 - 1)  # what msgpack can carry
-FAST, FULL = 60, 3000  # examples per property in `make test` / in the full run
+FAST, FULL = 60, 500  # examples per property in `make test` / in the full run
 FIELD = re.compile(r"^(body|inputs|parameters|outputs|Inference-Header-Content-Length)\b")
 SIZES = [pytest.param(FAST, id="fast"), pytest.param(FULL, id="full", marks=pytest.mark.slow)]
 

@@ -9,6 +9,7 @@ from torch import nn
 from model.config import HISTORY_DIM, PlanSConfig
 
 STYLE_ACCEL_SCALE = 2.0  # m/s^2 of rms acceleration that counts as fully aggressive
+HISTORY_UNITS = (50.0, 5.0, 0.05, 30.0, 0.3)  # x, y (m), psi (rad), v (m/s), a (m/s^2): typical spans of u
 
 
 def _rms(x: torch.Tensor) -> torch.Tensor:
@@ -43,6 +44,8 @@ class GRUStyleEncoder(nn.Module):
     def __init__(self, cfg: PlanSConfig) -> None:
         super().__init__()
         self.embed = nn.Linear(HISTORY_DIM, cfg.style_dim)
+        with torch.no_grad():  # start with O(1) inputs: raw metres would saturate the tanh and drown heading and accel
+            self.embed.weight /= torch.tensor(HISTORY_UNITS)
         self.gru = nn.GRU(input_size=cfg.style_dim, hidden_size=cfg.style_dim, batch_first=True)
 
     def forward(self, history: torch.Tensor) -> torch.Tensor:

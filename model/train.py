@@ -21,7 +21,6 @@ from model.scorer import PlanS
 from model.style import style_dropout
 
 TRAINED_SOURCES = ("learned", "residual")  # the wote cost sources with weights
-HISTORY_UNITS = (50.0, 5.0, 0.05, 30.0, 0.3)  # x, y (m), psi (rad), v (m/s), a (m/s^2): style-bearing psi and a amplified
 
 
 class SyntheticStream(IterableDataset):
@@ -45,15 +44,6 @@ def batches(cfg: PlanSConfig, data: str, seed: int, batch_size: int, workers: in
         return iter_shards(data, cfg, batch_size, loop=True)
     stream = SyntheticStream(cfg, seed, batch_size)
     return iter(DataLoader(stream, batch_size=None, num_workers=workers)) if workers else iter(stream)
-
-
-def init_style_encoder(model: PlanS) -> None:
-    """Divide the GRU's input weights by HISTORY_UNITS: raw metres and m/s saturate tanh(embed(u)) and drown the
-    style-bearing heading and acceleration, and then the code barely varies with style at the start of training."""
-    embed = getattr(model.graphs["style"].encoder, "embed", None)
-    if embed is not None:
-        with torch.no_grad():
-            embed.weight /= embed.weight.new_tensor(HISTORY_UNITS)
 
 
 def style_code(model: PlanS, history: torch.Tensor) -> torch.Tensor:
@@ -104,7 +94,6 @@ def train(
     torch.manual_seed(seed)
     train_cfg = dataclasses.replace(cfg, grid_h=train_grid[0], grid_w=train_grid[1]) if train_grid else cfg
     model = PlanS(train_cfg).train()
-    init_style_encoder(model)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=cfg.weight_decay)
     log_path = log_path or out / f"{cfg.name}_train_log.jsonl"
     log_path.parent.mkdir(parents=True, exist_ok=True)

@@ -125,8 +125,8 @@ class Batcher:
                 break
             if head.future.done():  # the head left (timeout); start over with the new head
                 return []
-        taken, samples = [], 0
-        for p in self._pending:
+        taken, samples = [head], head.job.batch_size  # the head always goes, so the queue can never stall on it
+        for p in self._pending[1:]:
             if p.job.key == head.job.key and samples + p.job.batch_size <= self.limits.max_batch_size and not p.future.done():
                 taken.append(p)
                 samples += p.job.batch_size

@@ -76,10 +76,13 @@ def write(out: Path) -> str:
     for r in rows:
         met = "-" if r["met"] is None else ("yes" if r["met"] else "**no**")
         lines.append(f"| {r['target']} | {r['measured']:.2f}x | {r['goal']} | {met} | {r['detail']} | `{r['command']}` |")
-    for name, title in (("latency", "Latency"), ("load", "Load"), ("peers", "Peers")):
+    if (out / "analysis.md").exists():  # the hand-written reading of these figures, kept beside them
+        lines += ["", (out / "analysis.md").read_text().strip()]
+    for name, title in (("latency", "Latency"), ("load", "Load"), ("peers", "Peers"), ("profile", "Profile")):
         if (out / f"{name}.md").exists():
             body = "\n".join("#" + ln if ln.startswith("## ") else ln for ln in (out / f"{name}.md").read_text().strip().splitlines())
-            lines += ["", f"## {title}", "", f"![{name}]({name}.png)", "", body]
+            image = [f"![{name}]({name}.png)", ""] if (out / f"{name}.png").exists() else []
+            lines += ["", f"## {title}", "", *image, body]
     text = "\n".join(lines) + "\n"
     (out / "README.md").write_text(text)
     return text

@@ -7,8 +7,10 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.responses import JSONResponse
 
+from service import codec
 from service.errors import ApiError
 from service.runtime import Runtime
+from service.shm import Lease
 
 
 async def get_runtime(request: Request) -> Runtime:  # async: FastAPI runs a sync dependency in a worker thread
@@ -55,6 +57,14 @@ async def read_body(request: Request, limit: int) -> bytes:
             raise ApiError(413, f"body: over max_body_bytes={limit}")
         chunks.append(chunk)
     return b"".join(chunks)
+
+
+async def read_v1_request(request: Request, runtime: Runtime, lease: Lease) -> tuple[str, dict, object]:
+    """A v1 body (msgpack or JSON) -> (its format, decoded input arrays, raw parameters)."""
+    fmt = codec.body_format(request.headers.get("content-type"))
+    body = codec.load_body(await read_body(request, runtime.settings.max_body_bytes), fmt)
+    inputs, parameters = codec.request_parts(body)
+    return fmt, codec.decode_inputs(inputs, runtime.settings.max_body_bytes, lease), parameters
 
 
 def error_response(exc: ApiError) -> JSONResponse:

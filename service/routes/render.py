@@ -5,8 +5,7 @@ import asyncio
 
 from fastapi import APIRouter, Request, Response
 
-from service import codec
-from service.deps import V1_BODY, Authorized, RuntimeDep, read_body
+from service.deps import V1_BODY, Authorized, RuntimeDep, read_v1_request
 from service.render import render_png
 
 router = APIRouter(tags=["render"], dependencies=Authorized)
@@ -17,9 +16,7 @@ async def render(model: str, request: Request, runtime: RuntimeDep) -> Response:
     """Sample 0 of the request: four channel panels, anchors coloured by fused score (best in white) or the waypoints."""
     with runtime.track(model) as outcome, runtime.lease() as lease:
         served = runtime.served(model)
-        fmt = codec.body_format(request.headers.get("content-type"))
-        inputs, parameters = codec.request_parts(codec.load_body(await read_body(request, runtime.settings.max_body_bytes), fmt))
-        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes, lease)
+        _, arrays, parameters = await read_v1_request(request, runtime, lease)
         scored = "anchors" in served.api.input_specs()
         wanted = ("cost_map", "fused_scores", "best_anchor") if scored else ("cost_map", "waypoints")
         _, answer = await runtime.infer(served, arrays, parameters, outcome, outputs=wanted)

@@ -4,7 +4,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 
 from service import codec
-from service.deps import V1_BODY, Authorized, RuntimeDep, read_body
+from service.deps import V1_BODY, Authorized, RuntimeDep, read_v1_request
 
 router = APIRouter(tags=["v1"], dependencies=Authorized)
 
@@ -14,11 +14,8 @@ async def predict(model: str, request: Request, runtime: RuntimeDep) -> Response
     """Run the model on the body's `inputs` with its `parameters`."""
     with runtime.track(model) as outcome, runtime.lease() as lease:
         served = runtime.served(model)
-        fmt = codec.body_format(request.headers.get("content-type"))
+        fmt, arrays, parameters = await read_v1_request(request, runtime, lease)
         out_fmt = codec.response_format(request.headers.get("accept"), fmt)
-        body = codec.load_body(await read_body(request, runtime.settings.max_body_bytes), fmt)
-        inputs, parameters = codec.request_parts(body)
-        arrays = codec.decode_inputs(inputs, runtime.settings.max_body_bytes, lease)
         params, answer = await runtime.infer(served, arrays, parameters, outcome)
         outputs = served.api.encode(answer.arrays, params)
         batch = next(iter(answer.arrays.values())).shape[0]

@@ -10,13 +10,17 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
-from export.manifest import is_current, sha256_file, write_manifest
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
+
 from export.onnx_export import export_graph, preset_metadata, tool_versions
 from export.triton import write_repository
 from export.variants import FP32_OPS, fused_ops, optimize, to_fp16
-from export.verify import TOLERANCE, check_onnx, parity
+from export.verify import check_onnx, parity
 from model.checkpoint import load_checkpoint
-from model.config import CONTRACT_VERSION
+from model.cli import HelpFormatter
+from model.contract import CONTRACT_VERSION, DIM_RANGES, PARITY_TOLERANCE
+from model.manifest import is_current, sha256_file, write_manifest
 
 log = logging.getLogger("plans.export")
 NOISY_LOGGERS = ("torch.onnx", "torch.export", "torch._dynamo", "torch.fx", "onnxscript", "onnx_ir")
@@ -59,15 +63,19 @@ def export_graph_files(model, graph: str, root: Path, meta: dict[str, str], fp16
     return entry
 
 
-def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, fp16: bool = False, triton_repo: str | Path | None = None) -> dict[str, Any]:
+def export_checkpoint(
+    checkpoint: str | Path, out_dir: str | Path, fp16: bool = False, triton_repo: str | Path | None = None,
+    dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
+) -> dict[str, Any]:
     """Export every graph of one checkpoint to out_dir/<preset>/ with manifest.json; returns the manifest."""
     model = load_checkpoint(checkpoint)
     digest = sha256_file(checkpoint)
-    meta = preset_metadata(model, digest)
+    meta = preset_metadata(model, digest, dim_ranges)
     root = Path(out_dir) / model.cfg.name
     root.mkdir(parents=True, exist_ok=True)
     with quiet():
-        graphs = {g: export_graph_files(model, g, root, meta, fp16) for g in model.graph_names}
+        bar = tqdm(model.graph_names, desc=f"export {model.cfg.name}", unit="graph", disable=None)  # off if no TTY
+        graphs = {g: export_graph_files(model, g, root, meta, fp16) for g in bar}
     manifest = {
         "preset": model.cfg.name,
         "config": model.cfg.to_dict(),
@@ -75,7 +83,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, fp16: bool = 
         "checkpoint": Path(checkpoint).name,
         "checkpoint_sha256": digest,
         "versions": tool_versions(),
-        "tolerance": {v: TOLERANCE[v] for v in ("fp32", "opt", "fp16") if v != "fp16" or fp16},
+        "tolerance": {v: PARITY_TOLERANCE[v] for v in ("fp32", "opt", "fp16") if v != "fp16" or fp16},
         "fp16_kept_fp32_ops": list(FP32_OPS),
         "graphs": graphs,
         "files": [name for g in graphs.values() for name in g["files"].values()],
@@ -99,22 +107,42 @@ def checkpoints(args: argparse.Namespace) -> list[Path]:
     return found
 
 
+def dim_range(text: str) -> tuple[str, tuple[int, int]]:
+    """`anchors=1:512` -> ("anchors", (1, 512)), for --dim-range."""
+    name, _, bounds = text.partition("=")
+    lo, _, hi = bounds.partition(":")
+    if name not in DIM_RANGES or not (lo.isdigit() and hi.isdigit()) or not 1 <= int(lo) <= int(hi):
+        names = ", ".join(DIM_RANGES)
+        raise argparse.ArgumentTypeError(f"expected NAME=MIN:MAX with 1 <= MIN <= MAX, NAME one of {names}")
+    return name, (int(lo), int(hi))
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="plans-export", description=__doc__)
+    parser = argparse.ArgumentParser(prog="plans-export", description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--checkpoint", action="append", help="a .safetensors checkpoint (repeat for several presets)")
     parser.add_argument("--weights-dir", help="export every *.safetensors checkpoint in this dir")
     parser.add_argument("--out", required=True, help="output dir: <out>/<preset>/<graph>[.opt|.fp16].onnx + manifest.json")
     parser.add_argument("--fp16", action="store_true", help="also write <graph>.fp16.onnx (fp32 on the wire)")
     parser.add_argument("--triton-repo", help="also lay out a Triton model repository here")
     parser.add_argument("--if-stale", action="store_true", help="skip a checkpoint whose export in --out is intact and current")
+    parser.add_argument("--dim-range", type=dim_range, action="append", default=[], metavar="NAME=MIN:MAX",
+                        help=f"narrow or widen one dynamic dim (the service enforces it); defaults: {DIM_RANGES}")
     args = parser.parse_args(argv)
+    ranges = DIM_RANGES | dict(args.dim_range)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    for ckpt in checkpoints(args):
-        if args.if_stale and is_current(args.out, ckpt):
-            log.info("%s: export in %s is current, skipped", ckpt, args.out)
-            continue
-        manifest = export_checkpoint(ckpt, args.out, fp16=args.fp16, triton_repo=args.triton_repo)
-        log.info("%s -> %s/%s (%d files)", ckpt, args.out, manifest["preset"], len(manifest["files"]))
+    written = []
+    with logging_redirect_tqdm():  # log lines above the progress bar, not through it
+        for ckpt in checkpoints(args):
+            if args.if_stale and is_current(args.out, ckpt):
+                log.info("%s: export in %s is current, skipped", ckpt, args.out)
+                continue
+            manifest = export_checkpoint(ckpt, args.out, fp16=args.fp16, triton_repo=args.triton_repo,
+                                         dim_ranges=ranges)
+            written.append(f"{Path(args.out) / manifest['preset']} ({len(manifest['files'])} files + manifest.json)")
+            log.info("%s -> %s", ckpt, written[-1])
+    log.info("wrote %s", ", ".join(written) if written else f"nothing: every export in {args.out} is current")
+    if args.triton_repo and written:
+        log.info("wrote the Triton model repository %s", args.triton_repo)
 
 
 if __name__ == "__main__":

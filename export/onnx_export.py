@@ -8,28 +8,21 @@ import onnx
 import onnxruntime
 import torch
 
-from export.manifest import sha256_file
-from model.config import CONTRACT_VERSION
+from model.calibration import get_calibration, to_json
+from model.contract import (
+    BATCH_DIM, CONTRACT_VERSION, COUPLER_GRAPH, COUPLER_OUTPUTS, DIM_RANGES, DYNAMIC_AXES, META_CALIBRATION,
+    META_COST_SOURCES, META_DIM_RANGES, SCORER_OUTPUTS, SOURCE_GRAPHS, STYLE_GRAPH, STYLE_OUTPUTS, dim_ranges_from_meta,
+    dim_ranges_to_meta,
+)
 from model.examples import example_inputs
-from model.scorer import PlanS
+from model.manifest import sha256_file
+from model.presets import PlanS
 
 __all__ = ["OPSET", "export_graph", "export_preset", "output_names", "preset_metadata", "sha256_file"]
 
 OPSET = 18  # the dynamo exporter writes an invalid model at opset 17
 EXPORT_BATCH = 2  # an example batch of 1 can silently fix the batch axis
-OUTPUT_NAMES = {
-    "style": ("style",),
-    "coupler": ("cost_logits", "cost_map", "prior_queries", "waypoints"),
-}
-SCORER_OUTPUTS = ("cost_logits", "cost_map", "anchor_cost", "fused_scores", "best_anchor")
-# dynamic axes besides the batch (axis 0 of every input): input name -> {axis: symbolic dim name}
-DYNAMIC_AXES = {
-    "anchors": {1: "anchors"},
-    "scores": {1: "anchors"},
-    "history": {1: "history_len"},
-    "semantic": {1: "semantic_h", 2: "semantic_w"},
-}
-DIM_RANGES = {"batch": (1, 4096), "anchors": (1, 8192), "history_len": (2, 256), "semantic_h": (2, 4096), "semantic_w": (2, 4096)}
+OUTPUT_NAMES = {STYLE_GRAPH: STYLE_OUTPUTS, COUPLER_GRAPH: COUPLER_OUTPUTS}  # any other graph is a scorer
 
 
 def output_names(graph: str) -> tuple[str, ...]:
@@ -38,12 +31,14 @@ def output_names(graph: str) -> tuple[str, ...]:
 
 def axis_names(name: str) -> dict[int, str]:
     """Symbolic dim names of one input's dynamic axes, batch first."""
-    return {0: "batch"} | DYNAMIC_AXES.get(name, {})
+    return {0: BATCH_DIM} | DYNAMIC_AXES.get(name, {})
 
 
-def dynamic_shapes(inputs: dict[str, torch.Tensor | None]) -> dict[str, dict[int, torch.export.Dim] | None]:
+def dynamic_shapes(
+    inputs: dict[str, torch.Tensor | None], ranges: dict[str, tuple[int, int]] = DIM_RANGES,
+) -> dict[str, dict[int, torch.export.Dim] | None]:
     """torch.export Dims for every present input: one shared Dim object per symbolic name."""
-    dims = {n: torch.export.Dim(n, min=lo, max=hi) for n, (lo, hi) in DIM_RANGES.items()}
+    dims = {n: torch.export.Dim(n, min=lo, max=hi) for n, (lo, hi) in ranges.items()}
     return {k: None if v is None else {a: dims[n] for a, n in axis_names(k).items()} for k, v in inputs.items()}
 
 
@@ -76,12 +71,18 @@ def tool_versions() -> dict[str, str | int]:
     return {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__, "opset": OPSET}
 
 
-def preset_metadata(model: PlanS, checkpoint_sha256: str = "") -> dict[str, str]:
-    """The metadata props every exported file of this preset carries."""
+def preset_metadata(
+    model: PlanS, checkpoint_sha256: str = "", dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
+) -> dict[str, str]:
+    """The metadata props every exported file of this preset carries: the service reads its limits and (wote) its
+    default lambda per cost source from them; the calibration itself is computed inside the scorer graphs."""
     return {
         "preset": model.cfg.name,
         "config": model.cfg.to_json(),
         "contract_version": CONTRACT_VERSION,
+        META_COST_SOURCES: json.dumps(SOURCE_GRAPHS[model.cfg.name], sort_keys=True),
+        META_DIM_RANGES: dim_ranges_to_meta(dim_ranges),
+        META_CALIBRATION: to_json(get_calibration(model)),
         "checkpoint_sha256": checkpoint_sha256,
         "tool_versions": json.dumps(tool_versions(), sort_keys=True),
     }
@@ -97,12 +98,17 @@ def set_metadata(proto: onnx.ModelProto, metadata: dict[str, str]) -> None:
 
 
 def export_graph(model: PlanS, graph: str, path: Path, metadata: dict[str, str]) -> Path:
-    """Write one graph as a self-contained .onnx file carrying `metadata` as its metadata props."""
+    """Write one graph as a self-contained .onnx file carrying `metadata` as its metadata props.
+
+    The dynamic ranges are those the metadata records (the contract's defaults where it records none), so the
+    file says what it was exported with.
+    """
     module = model.graphs[graph].eval()
     inputs = example_inputs(model.cfg, graph, batch=EXPORT_BATCH)
+    shapes = dynamic_shapes(inputs, dim_ranges_from_meta(metadata))
     with torch.no_grad():
         program = torch.onnx.export(
-            module, (), kwargs=inputs, dynamic_shapes=dynamic_shapes(inputs), opset_version=OPSET,
+            module, (), kwargs=inputs, dynamic_shapes=shapes, opset_version=OPSET,
             output_names=list(output_names(graph)), dynamo=True, external_data=False, verbose=False,
         )
     proto = program.model_proto
@@ -113,8 +119,10 @@ def export_graph(model: PlanS, graph: str, path: Path, metadata: dict[str, str])
     return path
 
 
-def export_preset(model: PlanS, out_dir: str | Path, checkpoint_sha256: str = "") -> dict[str, Path]:
+def export_preset(
+    model: PlanS, out_dir: str | Path, checkpoint_sha256: str = "", dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
+) -> dict[str, Path]:
     """Export every graph of `model` to out_dir/<preset>/<graph>.onnx; returns the paths by graph."""
-    meta = preset_metadata(model, checkpoint_sha256)
+    meta = preset_metadata(model, checkpoint_sha256, dim_ranges)
     root = Path(out_dir) / model.cfg.name
     return {g: export_graph(model, g, root / f"{g}.onnx", meta) for g in model.graph_names}

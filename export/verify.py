@@ -14,11 +14,11 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from model.config import HISTORY_DIM, PlanSConfig
+from model.config import PlanSConfig
+from model.contract import HISTORY_DIM, PARITY_TOLERANCE, STYLE_OUTPUTS
 from model.examples import example_inputs
-from model.scorer import PlanS
+from model.presets import PlanS
 
-TOLERANCE = {"fp32": 1e-4, "opt": 1e-4, "fp16": 1e-2}
 BATCHES = (1, 4)
 ANCHOR_COUNTS = (7, 40)  # neither is the export's example count
 HISTORY_LENS = (5, 11)  # the style graph's second dynamic axis
@@ -72,7 +72,7 @@ def parity_inputs(cfg: PlanSConfig, graph: str, batch: int, anchors: int, case: 
 
 
 def _outputs(result) -> dict[str, torch.Tensor]:
-    return result._asdict() if hasattr(result, "_asdict") else {"style": result}
+    return result._asdict() if hasattr(result, "_asdict") else dict(zip(STYLE_OUTPUTS, [result]))
 
 
 def decisive_agreement(fused: np.ndarray, best_ref: np.ndarray, best_got: np.ndarray, tol: float) -> tuple[int, int]:
@@ -86,7 +86,7 @@ def decisive_agreement(fused: np.ndarray, best_ref: np.ndarray, best_got: np.nda
 
 def parity(model: PlanS, graph: str, path: Path, variant: str = "fp32") -> Parity:
     """Compare ONNX Runtime (CPU) on `path` with torch over batches x anchor counts; raises ParityError."""
-    tol = TOLERANCE[variant]
+    tol = PARITY_TOLERANCE[variant]
     module = model.graphs[graph].eval()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [o.name for o in session.get_outputs()]

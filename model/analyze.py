@@ -3,8 +3,10 @@
 The first CSV is the baseline. Variants are joined on `token` (valid rows only, the `average` row dropped).
 Reports: mean score per variant; difficulty bands by the baseline's score (< 0.7, 0.7-0.9, >= 0.9);
 n_chal = the number of the baseline's sub-metrics NC, DAC, EP, TTC, comfort below 0.95 and, per n_chal, the
-pairwise win rates with ties excluded; and the per-scene oracle (best score per scene over the variants after
-the baseline, or over all variants when there is only one after it). Accepts NAVSIM v1 and v2 CSVs."""
+pairwise win rates with ties excluded; the per-scene oracle (best score per scene over the variants after
+the baseline, or over all variants when there is only one after it); and the band-switch selector, which runs in
+each difficulty band the pool variant with the best mean there (the paper's "learned on hard scenes, rule
+otherwise"; chosen on the same scenes, so a diagnostic like the oracle). Accepts NAVSIM v1 and v2 CSVs."""
 from __future__ import annotations
 
 import argparse
@@ -14,6 +16,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+from model.cli import HelpFormatter
 
 BANDS = (("hard (<0.7)", 0.0, 0.7), ("medium (0.7-0.9)", 0.7, 0.9), ("easy (>=0.9)", 0.9, np.inf))
 CHALLENGE_THRESHOLD = 0.95
@@ -86,7 +90,19 @@ def analyze(tables: dict[str, dict[str, dict[str, float]]]) -> dict:
         out["n_chal"].append(row)
     pool = names[1:] if len(names) > 2 else names
     out["oracle"] = {"over": pool, "mean_score": float(np.max([score[n] for n in pool], axis=0).mean())}
+    out["band_switch"] = band_switch(score, names[0], pool)
     return out
+
+
+def band_switch(score: dict[str, np.ndarray], baseline: str, pool: list[str]) -> dict:
+    """Per baseline difficulty band, the pool variant with the best mean score there; the mean of that switch."""
+    switched, choice = np.zeros_like(score[baseline]), {}
+    for label, lo, hi in BANDS:
+        mask = (score[baseline] >= lo) & (score[baseline] < hi)
+        if mask.any():
+            choice[label] = max(pool, key=lambda n: score[n][mask].mean())
+            switched[mask] = score[choice[label]][mask]
+    return {"choice": choice, "mean_score": float(switched.mean())}
 
 
 def _f(v) -> str:
@@ -98,7 +114,9 @@ def markdown(res: dict) -> str:
     names = res["variants"]
     lines = [f"Scenes joined on token: {res['scenes']} (baseline: {res['baseline']})", "", "| variant | mean score |", "|---|---|"]
     lines += [f"| {n} | {_f(v)} |" for n, v in res["mean_score"].items()]
-    lines += [f"| oracle over {', '.join(res['oracle']['over'])} | {_f(res['oracle']['mean_score'])} |", ""]
+    lines += [f"| oracle over {', '.join(res['oracle']['over'])} | {_f(res['oracle']['mean_score'])} |"]
+    switch = ", ".join(f"{band}: {n}" for band, n in res["band_switch"]["choice"].items())
+    lines += [f"| band switch ({switch}) | {_f(res['band_switch']['mean_score'])} |", ""]
     lines += ["| difficulty band | N | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     lines += [f"| {b['band']} | {b['n']} | " + " | ".join(_f(b[n]) for n in names) + " |" for b in res["bands"]]
     pairs = [k for k in res["n_chal"][0] if k not in ("n_chal", "n")]
@@ -137,23 +155,28 @@ def figure(res: dict, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="plans-analyze", description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("csv", nargs="+", help="per-scene score CSVs, baseline first; NAME=PATH names a variant (default: file stem)")
-    parser.add_argument("--out", type=Path, help="directory for analysis.json, analysis.md and analysis.png")
+    parser.add_argument("--out", type=Path,
+                        help="directory for analysis.json, analysis.md and analysis.png (default: print the tables only)")
     args = parser.parse_args(argv)
     tables = {}
-    for item in args.csv:
-        name, path = item.split("=", 1) if "=" in item and not Path(item).exists() else (Path(item).stem, item)
-        if name in tables:
-            raise SystemExit(f"two variants named {name!r}; name them NAME=PATH")
-        tables[name] = read_scores(path)
-    res = analyze(tables)
+    try:
+        for item in args.csv:
+            name, path = item.split("=", 1) if "=" in item and not Path(item).exists() else (Path(item).stem, item)
+            if name in tables:
+                raise SystemExit(f"plans-analyze: two variants named {name!r}; name them NAME=PATH")
+            tables[name] = read_scores(path)
+        res = analyze(tables)
+    except (OSError, ValueError) as exc:  # a missing file or a CSV without the columns: one line, no traceback
+        raise SystemExit(f"plans-analyze: {exc}") from None
     print(markdown(res))
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "analysis.json").write_text(json.dumps(res, indent=2) + "\n")
         (args.out / "analysis.md").write_text(markdown(res))
         figure(res, args.out / "analysis.png")
+        print(f"wrote {args.out / 'analysis.json'}, analysis.md and analysis.png")
 
 
 if __name__ == "__main__":

@@ -8,12 +8,8 @@ from typing import Any, ClassVar
 
 import torch
 
-CONTRACT_VERSION = "1"
-CHANNELS = ("dynamic", "offroad", "static", "drivability")
-CHANNEL_WEIGHTS = (1.0, 1.0, 1.0, -1.0)  # drivability is an inverse cost
-NUM_CHANNELS = len(CHANNELS)
-EGO_DIM = 3  # (speed m/s, yaw rate rad/s, longitudinal accel m/s^2)
-HISTORY_DIM = 5  # (x, y, psi, v, a)
+# defined in the torch-free contract; re-exported because the model's modules read them from here
+from model.contract import CHANNEL_WEIGHTS, CHANNELS, CONTRACT_VERSION, EGO_DIM, HISTORY_DIM, NUM_CHANNELS  # noqa: F401
 
 
 @dataclass(frozen=True)

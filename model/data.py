@@ -14,14 +14,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.config import EGO_DIM, HISTORY_DIM, NUM_CHANNELS, PlanSConfig, WoteConfig
+from model.config import PlanSConfig
+from model.contract import EGO_DIM, HISTORY_DIM, NUM_CHANNELS
+from model.presets import preset_for
 
 COMMON_KEYS = ("bev", "ego", "history", "semantic", "cost_gt", "expert")
 
 
 def shard_keys(cfg: PlanSConfig) -> tuple[str, ...]:
-    """The arrays a shard of this preset must hold."""
-    return COMMON_KEYS + (("anchors", "scores") if isinstance(cfg, WoteConfig) else ("queries",))
+    """The arrays a shard of this preset must hold: the common ones, then the host's planning inputs."""
+    return COMMON_KEYS + preset_for(cfg).plan_keys
 
 
 def expected_shapes(cfg: PlanSConfig) -> dict[str, tuple[int | None, ...]]:
@@ -34,11 +36,7 @@ def expected_shapes(cfg: PlanSConfig) -> dict[str, tuple[int | None, ...]]:
         "cost_gt": (NUM_CHANNELS, cfg.grid_h, cfg.grid_w),
         "expert": (cfg.horizon, None),
     }
-    if isinstance(cfg, WoteConfig):
-        shapes |= {"anchors": (None, cfg.horizon, None), "scores": (None,)}
-    else:
-        shapes["queries"] = (cfg.horizon, cfg.query_dim)
-    return shapes
+    return shapes | preset_for(cfg).plan_shapes()
 
 
 def check_shard(arrays: dict[str, np.ndarray], cfg: PlanSConfig, name: str) -> int:
@@ -54,8 +52,7 @@ def check_shard(arrays: dict[str, np.ndarray], cfg: PlanSConfig, name: str) -> i
             raise ValueError(f"{name}: {key!r} has shape {got}, expected (N={n}, {', '.join('*' if w is None else str(w) for w in want)})")
     if arrays["semantic"].dtype != np.uint8:
         raise ValueError(f"{name}: 'semantic' must be uint8 class ids, got {arrays['semantic'].dtype}")
-    if isinstance(cfg, WoteConfig) and arrays["scores"].shape[1] != arrays["anchors"].shape[1]:
-        raise ValueError(f"{name}: 'scores' has {arrays['scores'].shape[1]} anchors, 'anchors' has {arrays['anchors'].shape[1]}")
+    preset_for(cfg).check_plan_arrays(arrays, name)
     return n
 
 

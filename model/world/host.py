@@ -1,14 +1,17 @@
 """The frozen stand-in host: a fixed, seeded random linear map of a noisy multi-scale blur of the one-hot semantic
-raster (and the host's predicted future occupancy) into C channels, and the host's waypoint queries.
+raster (and the host's predicted future occupancy) into C channels, and the host's planning inputs: the
+regression host's waypoint queries, the anchor host's vocabulary and native scores.
 Nothing here is trained; its weights depend only on the seed and the sizes, not on the grid resolution."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model.config import PlanSConfig
+from model.config import PlanSConfig, WoteConfig
 from model.rule import NUM_CLASSES, gaussian_kernel
 from model.world.raster import OCCUPANCY_TIMES
 
@@ -18,6 +21,9 @@ BEV_NOISE = 0.1
 QUERY_NOISE = 0.1
 QUERY_FREQS = 8
 INPUT_CHANNELS = NUM_CLASSES + len(OCCUPANCY_TIMES)
+SCORE_TEMP = 4.0  # m of mean distance to the host's plan per unit of log-score
+SCORE_NOISE = 0.2
+ANCHOR_FILE = Path(__file__).resolve().parent.parent / "data" / "wote_anchors.npy"  # built by model.anchors
 
 
 def blur_metric(x: torch.Tensor, sigma_m: float, cell_x: float, cell_y: float) -> torch.Tensor:
@@ -63,8 +69,8 @@ class HostQueries:
         self.proj = torch.randn(cfg.query_dim, n_feat, generator=g) / math.sqrt(n_feat)  # (d, F)
 
     @torch.no_grad()
-    def __call__(self, plan: torch.Tensor, g: torch.Generator) -> torch.Tensor:
-        """plan (B, T, 2) metres -> queries (B, T, d)."""
+    def __call__(self, plan: torch.Tensor, g: torch.Generator) -> dict[str, torch.Tensor]:
+        """plan (B, T, 2) metres -> {"queries": (B, T, d)}."""
         cfg = self.cfg
         b, t, _ = plan.shape
         time = (torch.arange(1, t + 1, dtype=torch.float32) * cfg.dt).expand(b, t)
@@ -73,4 +79,32 @@ class HostQueries:
         ang = u.unsqueeze(-1) * freqs  # (B, T, 3, n)
         feats = torch.cat([u.unsqueeze(-1), ang.sin(), ang.cos()], dim=-1).flatten(2)  # (B, T, F)
         q = feats @ self.proj.t()
-        return q + QUERY_NOISE * torch.randn(q.shape, generator=g)
+        return {"queries": q + QUERY_NOISE * torch.randn(q.shape, generator=g)}
+
+
+def load_anchors(cfg: WoteConfig, path: Path = ANCHOR_FILE) -> torch.Tensor:
+    """The shipped anchor vocabulary (A, T, 2), checked against the config's A and T."""
+    anchors = torch.from_numpy(np.load(path, allow_pickle=False)).float()
+    if anchors.shape != (cfg.num_anchors, cfg.horizon, 2):
+        raise ValueError(f"{path}: anchors {tuple(anchors.shape)}, config needs ({cfg.num_anchors}, {cfg.horizon}, 2); "
+                         "rebuild with python -m model.anchors")
+    return anchors
+
+
+def native_scores(anchors: torch.Tensor, reference: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """Imitation-like log-score r (B, A): log-softmax over anchors (A, T, 2) of closeness to the host's own plans
+    (B, T, 2), plus noise."""
+    dist = torch.linalg.vector_norm(anchors[None] - reference[:, None], dim=-1).mean(dim=-1)  # (B, A)
+    return torch.log_softmax(-dist / SCORE_TEMP + SCORE_NOISE * torch.randn(dist.shape, generator=g), dim=1)
+
+
+class HostScores:
+    """The anchor host's planning inputs: its fixed vocabulary (A, T, 2) and native scores for each batch."""
+
+    def __init__(self, anchors: torch.Tensor) -> None:
+        self.anchors = anchors
+
+    def __call__(self, plan: torch.Tensor, g: torch.Generator) -> dict[str, torch.Tensor]:
+        """plan (B, T, 2) -> {"anchors": (B, A, T, 2), "scores": (B, A)}."""
+        anchors = self.anchors.expand(plan.shape[0], -1, -1, -1)
+        return {"anchors": anchors, "scores": native_scores(self.anchors, plan, g)}

@@ -11,13 +11,13 @@ import torch
 from onnx import TensorProto, helper
 
 from export.cli import main
-from export.manifest import read_manifest, sha256_file
 from export.onnx_export import canonical_dims, output_names
 from export.variants import FP32_OPS
 from export.verify import ParityError, decisive_agreement, parity, relative_error
-from model.config import CONTRACT_VERSION
-from model.scorer import PlanS
-from tests.export.conftest import SMALL
+from model.contract import CONTRACT_VERSION, DIM_RANGES, META_COST_SOURCES, META_DIM_RANGES, SOURCE_GRAPHS
+from model.presets import PlanS
+from model.manifest import read_manifest, sha256_file
+from tests.helpers.checkpoints import SMALL
 
 GRAPHS = [("wote", g) for g in ("style", "learned", "rule", "residual")] + [("resworld", g) for g in ("style", "coupler")]
 VARIANTS = {"fp32": "{g}.onnx", "opt": "{g}.opt.onnx", "fp16": "{g}.fp16.onnx"}
@@ -86,6 +86,8 @@ def test_every_file_carries_preset_config_contract_checkpoint_and_tool_metadata(
         assert json.loads(meta["config"]) == json.loads(cfg.to_json())
         assert meta["contract_version"] == CONTRACT_VERSION
         assert meta["checkpoint_sha256"] == digest
+        assert json.loads(meta[META_COST_SOURCES]) == SOURCE_GRAPHS[preset]
+        assert json.loads(meta[META_DIM_RANGES]) == {name: list(bounds) for name, bounds in DIM_RANGES.items()}
         versions = json.loads(meta["tool_versions"])
         assert versions["torch"] == torch.__version__ and versions["onnx"] == onnx.__version__
         assert versions["onnxruntime"] == ort.__version__ and versions["opset"] >= 18

@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from export.manifest import MANIFEST, IntegrityError, is_current, read_manifest, sha256_file, verify
-from tests.export.conftest import write_checkpoint
+from model.manifest import MANIFEST, IntegrityError, is_current, read_manifest, sha256_file, verify
+from tests.helpers.checkpoints import write_checkpoint
 
 
 def test_manifest_lists_every_graph_file_with_its_sha256(exported):
@@ -74,6 +74,7 @@ def test_is_current_only_for_the_same_checkpoint_and_intact_files(exported, copy
     assert not is_current(tmp_path / "nowhere", exported.checkpoints["wote"])
 
 
-def test_manifest_module_reads_without_torch():
-    code = "import sys, export.manifest; assert 'torch' not in sys.modules, 'torch imported'"
+def test_contract_and_manifest_import_with_torch_onnx_and_onnxruntime_blocked():
+    """The service reads both at startup and has none of these: a None entry in sys.modules makes `import` fail."""
+    code = "import sys; sys.modules.update(torch=None, onnx=None, onnxruntime=None); import model.contract, model.manifest"
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -8,7 +8,7 @@ from safetensors.torch import load_file, save_file
 from model.checkpoint import load_checkpoint, read_config, save_checkpoint
 from model.config import WoteConfig
 from model.examples import example_inputs
-from model.scorer import PlanS
+from model.presets import PlanS
 
 CFG = WoteConfig(grid_h=16, grid_w=16, bev_channels=8, num_anchors=12)
 

@@ -8,14 +8,14 @@ import torch
 from model.checkpoint import load_checkpoint
 from model.data import iter_shards, shard_keys, write_shard
 from model.train import main as train_main
-from model.world import World
+from model.presets import preset_for
 from tests.model.world_fixtures import TINY_RESWORLD, TINY_WOTE, tiny_resworld, tiny_wote
 
 
 @pytest.mark.parametrize("make_cfg", [tiny_wote, tiny_resworld])
 def test_shards_stream_back_the_batches_they_were_written_from(tmp_path, make_cfg):
     cfg = make_cfg()
-    world = World(cfg)
+    world = preset_for(cfg).world()
     first, second = world.batch((0, 0, 0), 3)[0], world.batch((0, 0, 1), 2)[0]
     write_shard(tmp_path / "000", first, cfg)
     write_shard(tmp_path / "001", second, cfg)
@@ -30,7 +30,7 @@ def test_shards_stream_back_the_batches_they_were_written_from(tmp_path, make_cf
 
 def test_a_mis_shaped_or_missing_array_is_named(tmp_path):
     cfg = tiny_wote()
-    batch = World(cfg).batch((0, 0, 0), 2)[0]
+    batch = preset_for(cfg).world().batch((0, 0, 0), 2)[0]
     with pytest.raises(ValueError, match="'cost_gt'"):
         write_shard(tmp_path / "bad", {**batch, "cost_gt": batch["cost_gt"][:, :3]}, cfg)
     np.savez(tmp_path / "partial.npz", bev=batch["bev"].numpy())
@@ -41,7 +41,7 @@ def test_a_mis_shaped_or_missing_array_is_named(tmp_path):
 @pytest.mark.parametrize("preset, tiny", [("wote", TINY_WOTE), ("resworld", TINY_RESWORLD)])
 def test_one_training_step_on_shards_through_the_cli(tmp_path, preset, tiny):
     cfg = (tiny_wote if preset == "wote" else tiny_resworld)()
-    write_shard(tmp_path / "shards" / "000", World(cfg).batch((0, 9, 0), 2)[0], cfg)
+    write_shard(tmp_path / "shards" / "000", preset_for(cfg).world().batch((0, 9, 0), 2)[0], cfg)
     sets = [a for k, v in tiny.items() for a in ("--set", f"{k}={v}")]
     train_main(["--preset", preset, "--steps", "1", "--batch-size", "2", "--data", str(tmp_path / "shards"), "--out", str(tmp_path / "ckpt"), *sets])
     model = load_checkpoint(tmp_path / "ckpt" / f"{preset}.safetensors")

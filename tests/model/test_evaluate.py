@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from model.checkpoint import save_checkpoint
-from model.evaluate import auroc, iou, main, plan_metrics
-from model.scorer import PlanS
-from model.world import World
-from model.world.scene import collisions
+from model.eval.driving import candidate_metrics, previous_pose
+from model.eval.metrics import auroc, iou
+from model.eval.selection import candidate_tables, selection_metrics
+from model.evaluate import main
+from model.presets import PlanS, preset_for
 from tests.model.world_fixtures import tiny_resworld, tiny_wote
 
 
@@ -28,13 +29,19 @@ def test_iou_by_hand():
     assert iou(np.array([0.9, 0.6, 0.2, 0.1]), np.array([1, 0, 1, 0])) == pytest.approx(1 / 3)
 
 
-def test_plan_metrics_agree_with_the_scene_geometry():
+def test_a_selection_reads_its_anchors_row_of_the_driving_metrics():
     cfg = tiny_wote()
-    _, samples = World(cfg).batch((1, 0, 0), 3)
-    experts = np.stack([s.expert for s in samples])
-    m = plan_metrics(samples, experts, cfg.dt)
-    np.testing.assert_allclose(m["l2"], 0.0)
-    assert list(m["collision"]) == [collisions(s.scene, s.expert, cfg.dt).any() for s in samples]
+    b, samples = preset_for(cfg).world().batch((1, 0, 0), 3)
+    tables, _ = candidate_tables(samples, b["anchors"], cfg.dt)
+    idx = np.array([0, 5, 17])
+    m = selection_metrics(tables, idx, samples, b["anchors"])
+    for j, (s, i) in enumerate(zip(samples, idx)):
+        traj = b["anchors"][j, i].double().numpy()
+        direct = candidate_metrics(s.scene, traj[None], previous_pose(s.history), cfg.dt)
+        assert m["no_at_fault_collisions"][j] == direct["no_at_fault_collisions"][0]
+        assert m["progress_m"][j] == direct["progress_m"][0]
+        assert m["collision"][j] == float(direct["no_at_fault_collisions"][0] < 1.0)
+        assert m["l2"][j] == pytest.approx(np.linalg.norm(traj - s.expert, axis=-1).mean())
 
 
 @pytest.mark.parametrize("make_cfg", [tiny_wote, tiny_resworld])

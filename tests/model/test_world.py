@@ -5,10 +5,11 @@ import torch
 
 from model.config import WoteConfig
 from model.style import kinematic_style_score
-from model.world import World, sample_world
-from model.world.anchors import kmeans, load_anchors
+from model.anchors import kmeans
+from model.presets import preset_for
+from model.world import sample_world
 from model.world.expert import STOP_GAP, ego_history, expert_trajectory
-from model.world.host import HostEncoder
+from model.world.host import HostEncoder, load_anchors
 from model.world.raster import CENTERLINE, EGO_ID, ROAD, STATIC_OBJECT, WALKWAY, cost_gt, safety_margin, semantic_raster
 from model.world.scene import CAR_HALF, STATIC, Scene, box_distance, collisions
 from tests.model.world_fixtures import tiny_resworld, tiny_wote
@@ -22,9 +23,9 @@ def straight_scene(boxes: list[list[float]], speed: float = 8.0, style=(0.5, 0.5
 @pytest.mark.parametrize("make_cfg", [tiny_wote, tiny_resworld])
 def test_batch_is_deterministic_in_its_key(make_cfg):
     cfg = make_cfg()
-    a, _ = World(cfg).batch((0, 3, 1), 2)
-    b, _ = World(cfg).batch((0, 3, 1), 2)
-    c, _ = World(cfg).batch((0, 3, 2), 2)
+    a, _ = preset_for(cfg).world().batch((0, 3, 1), 2)
+    b, _ = preset_for(cfg).world().batch((0, 3, 1), 2)
+    c, _ = preset_for(cfg).world().batch((0, 3, 2), 2)
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not torch.equal(a["bev"], c["bev"])
@@ -123,11 +124,11 @@ def test_host_encoder_is_frozen_and_resolution_free():
 
 def test_native_scores_prefer_anchors_near_the_hosts_plan():
     cfg = tiny_wote()
-    b, samples = World(cfg).batch((1, 0, 0), 3)
+    b, samples = preset_for(cfg).world().batch((1, 0, 0), 3)
     ref = torch.from_numpy(np.stack([s.reference for s in samples])).float()
     dist = torch.linalg.vector_norm(b["anchors"] - ref[:, None], dim=-1).mean(dim=-1)
     # the score is -distance plus small noise: the best-scored anchor is among the few nearest
     best = b["scores"].argmax(dim=1)
     rank = (dist < dist.gather(1, best[:, None])).sum(dim=1)
     assert (rank < 10).all()
-    assert sample_world(np.random.default_rng(0), cfg).expert.shape == (cfg.horizon, 2)
+    assert sample_world(np.random.default_rng(0), cfg, history_len=8).expert.shape == (cfg.horizon, 2)

@@ -1,6 +1,7 @@
 """The export manifest: which files a preset's model dir holds, their sha256, and what they came from.
 
-Torch-free (stdlib + safetensors' numpy reader), so the service can verify a model dir at startup.
+Torch-free (stdlib + safetensors' numpy reader): the export writes it, the service verifies a model dir at startup,
+and neither reaches into the other's package for it.
 """
 from __future__ import annotations
 

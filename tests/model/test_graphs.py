@@ -1,5 +1,6 @@
-"""Every graph at batch 1 and 3: the contract's shapes and dtypes; gradients reach every parameter."""
+"""Every graph at batch 1 and 3: the contract's shapes and dtypes and inputs; gradients reach every parameter."""
 import dataclasses
+import inspect
 
 import pytest
 import torch
@@ -7,7 +8,8 @@ import torch
 from model.config import ResWorldConfig, WoteConfig
 from model.examples import example_inputs
 from model.fusion import anchor_cost, fuse_rewards
-from model.scorer import AnchorScorer, PlanS
+from model.graphs import build_scorer
+from model.presets import PlanS
 
 WOTE = WoteConfig(grid_h=16, grid_w=16, bev_channels=8, num_anchors=12, semantic_h=32, semantic_w=16)
 RESWORLD = ResWorldConfig(grid_h=20, grid_w=20, bev_channels=8, query_dim=16, prior_grid=10, prior_heads=2,
@@ -28,7 +30,7 @@ def test_anchor_scorer_shapes(batch, source):
 def test_anchor_scorer_composes_the_fusion_functions():
     kw = example_inputs(WOTE, "learned", batch=2, anchors=6)
     kw["lam"] = torch.tensor([0.5, 2.0])
-    out = AnchorScorer(WOTE, "learned")(**kw)
+    out = build_scorer(WOTE, "learned")(**kw)
     assert torch.allclose(out.anchor_cost, anchor_cost(out.cost_logits, kw["anchors"], WOTE))
     assert torch.allclose(out.fused_scores, fuse_rewards(kw["scores"], out.anchor_cost, kw["lam"]))
 
@@ -46,7 +48,7 @@ def test_regression_coupler_and_style_shapes(batch):
 
 def test_unknown_cost_source_is_refused():
     with pytest.raises(ValueError, match="unknown cost source"):
-        AnchorScorer(WOTE, "oracle")
+        build_scorer(WOTE, "oracle")
 
 
 @pytest.mark.parametrize("cfg", [WOTE, RESWORLD], ids=["wote", "resworld"])
@@ -79,3 +81,35 @@ def test_ablation_switches_remove_the_interfaces():
     assert not any(".prior." in n or "gate_logit" in n for n in names)
     full = [n for n, _ in PlanS(RESWORLD).named_parameters()]
     assert any(".prior." in n for n in full) and any("gate_logit" in n for n in full)
+
+
+@pytest.mark.parametrize("cfg, graphs", [
+    (WOTE, {"style": ("history",), "learned": ("bev", "ego", "style", "anchors", "scores", "lam"),
+            "rule": ("semantic", "anchors", "scores", "lam"),
+            "residual": ("bev", "ego", "style", "semantic", "anchors", "scores", "lam")}),
+    (RESWORLD, {"style": ("history",), "coupler": ("bev", "ego", "style", "queries")}),
+], ids=["wote", "resworld"])
+def test_each_forward_takes_exactly_the_onnx_inputs_the_service_feeds(cfg, graphs):
+    """The reference: the input names and order of the graphs exported before the per-preset split."""
+    model = PlanS(cfg)
+    assert {name: graph.input_names for name, graph in model.graphs.items()} == graphs
+    for name, graph in model.graphs.items():
+        assert tuple(inspect.signature(graph.forward).parameters) == graphs[name]
+        assert tuple(example_inputs(cfg, name, batch=1, anchors=3)) == graphs[name]
+
+
+def test_residual_scorer_is_the_rule_plus_the_learned_logits():
+    """Independent reference: the rule and learned scorers' logits, the learned one given the residual's decoder."""
+    torch.manual_seed(0)
+    model = PlanS(WOTE)
+    with torch.no_grad():
+        for p in model.graphs["residual"].parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    model.graphs["learned"].cost.decoder.load_state_dict(model.graphs["residual"].cost.decoder.state_dict())
+    kw = example_inputs(WOTE, "residual", batch=2, anchors=4)
+    with torch.no_grad():
+        residual = model.graphs["residual"](**kw).cost_logits
+        rule = model.graphs["rule"](kw["semantic"], kw["anchors"], kw["scores"], kw["lam"]).cost_logits
+        learned = model.graphs["learned"](kw["bev"], kw["ego"], kw["style"], kw["anchors"], kw["scores"], kw["lam"])
+    learned = learned.cost_logits
+    torch.testing.assert_close(residual, rule + learned)

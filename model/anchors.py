@@ -1,5 +1,6 @@
-"""The wote anchor vocabulary: k-means over many synthetic expert trajectories (WoTE's recipe on navtrain).
-`python -m model.world.anchors` writes model/data/wote_anchors.npy (A x T x 2, float32)."""
+"""The wote anchor vocabulary's builder: k-means over many synthetic expert trajectories (WoTE's recipe on
+navtrain). It samples the world, so it sits above it; the world only loads the result (model.world.host).
+`python -m model.anchors` writes model/data/wote_anchors.npy (A x T x 2, float32)."""
 from __future__ import annotations
 
 import argparse
@@ -7,10 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from model.cli import HelpFormatter
 from model.config import WoteConfig
+from model.presets import preset_for
+from model.world import sample_world
+from model.world.host import ANCHOR_FILE
 
-ANCHOR_FILE = Path(__file__).resolve().parent.parent / "data" / "wote_anchors.npy"
 ANCHOR_SEED = 7
 
 
@@ -28,9 +33,10 @@ def kmeans(x: torch.Tensor, k: int, iters: int, g: torch.Generator) -> torch.Ten
 
 def expert_pool(cfg: WoteConfig, n: int, seed: int) -> torch.Tensor:
     """n expert trajectories (n, T, 2) from independent synthetic scenes."""
-    from model.world import sample_world
-
-    return torch.from_numpy(np.stack([sample_world(np.random.default_rng([seed, i]), cfg).expert for i in range(n)])).float()
+    history_len = preset_for(cfg).history_len  # drawn before the scene: it shapes each scene's random stream
+    scenes = tqdm(range(n), desc="expert trajectories", unit="scene", leave=False)
+    experts = [sample_world(np.random.default_rng([seed, i]), cfg, history_len).expert for i in scenes]
+    return torch.from_numpy(np.stack(experts)).float()
 
 
 def build_anchors(cfg: WoteConfig, n: int = 20000, iters: int = 50, seed: int = ANCHOR_SEED) -> torch.Tensor:
@@ -41,18 +47,10 @@ def build_anchors(cfg: WoteConfig, n: int = 20000, iters: int = 50, seed: int = 
     return anchors[torch.argsort(anchors[:, -1, 0])]
 
 
-def load_anchors(cfg: WoteConfig, path: Path = ANCHOR_FILE) -> torch.Tensor:
-    """The shipped vocabulary (A, T, 2), checked against the config's A and T."""
-    anchors = torch.from_numpy(np.load(path, allow_pickle=False)).float()
-    if anchors.shape != (cfg.num_anchors, cfg.horizon, 2):
-        raise ValueError(f"{path}: anchors {tuple(anchors.shape)}, config needs ({cfg.num_anchors}, {cfg.horizon}, 2); rebuild with python -m model.world.anchors")
-    return anchors
-
-
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--scenes", type=int, default=20000)
-    parser.add_argument("--out", type=Path, default=ANCHOR_FILE)
+    parser = argparse.ArgumentParser(prog="python -m model.anchors", description=__doc__, formatter_class=HelpFormatter)
+    parser.add_argument("--scenes", type=int, default=20000, help="synthetic scenes whose experts are clustered")
+    parser.add_argument("--out", type=Path, default=ANCHOR_FILE, help="the .npy file to write")
     args = parser.parse_args(argv)
     anchors = build_anchors(WoteConfig(), n=args.scenes)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,106 @@
+"""The cost calibration: the fit recovers known parameters, the scorer graphs apply it (in PyTorch and in the
+exported ONNX graph), checkpoints carry it (schema 1 still loads), and the service serves its default lambda."""
+import math
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from export.onnx_export import export_preset
+from model.calibration import (
+    SourceCalibration,
+    get_calibration,
+    identity,
+    set_calibration,
+)
+from model.checkpoint import load_checkpoint, save_checkpoint
+from model.config import WoteConfig
+from model.contract import default_lambda_from_meta
+from model.eval.calibrate import fit_scale_offset
+from model.examples import example_inputs
+from model.presets import PlanS
+from service.model_api import ModelAPI
+from service.settings import Settings
+
+CFG = WoteConfig(grid_h=16, grid_w=16, bev_channels=8, num_anchors=12, film_hidden=8, decoder_hidden=8,
+                 semantic_h=24, semantic_w=32)
+FITTED = {"learned": SourceCalibration(1.5, -0.5, 2.0), "rule": SourceCalibration(0.25, 11.0, 4.0),
+          "residual": SourceCalibration(1.0, 0.5, 0.5)}
+
+
+def calibrated_model() -> PlanS:
+    torch.manual_seed(0)
+    model = PlanS(CFG).eval()
+    set_calibration(model, FITTED)
+    return model
+
+
+def test_fit_recovers_the_scale_and_offset_that_generated_the_choices():
+    g = torch.Generator().manual_seed(0)
+    n, a = 4000, 16
+    cost = torch.randn(n, a, generator=g, dtype=torch.float64) * 3.0 - 2.0
+    scores = torch.randn(n, a, generator=g, dtype=torch.float64)
+    logits = scores - torch.nn.functional.softplus(0.7 * cost + 1.5)  # log softmax up to a constant, lambda = 1
+    target = torch.multinomial(torch.softmax(logits, dim=1), 1, generator=g).squeeze(1)
+    scale, offset = fit_scale_offset(cost, scores, target)
+    assert scale == pytest.approx(0.7, abs=0.1) and offset == pytest.approx(1.5, abs=0.25)
+
+
+def test_scorer_fuses_the_calibrated_cost_as_a_float64_reference_does():
+    model = calibrated_model()
+    raw = PlanS(CFG).eval()
+    raw.load_state_dict(model.state_dict())
+    for source, cal in FITTED.items():
+        kw = example_inputs(CFG, source, batch=2)
+        with torch.no_grad():
+            out, ref = model.graphs[source](**kw), raw.graphs[source](**kw)
+        c = cal.scale * ref.anchor_cost.double() + cal.offset
+        fused = kw["scores"].double() + kw["lam"].double()[:, None] * torch.clamp(
+            torch.log1p(-torch.sigmoid(c)), min=math.log(1e-6))
+        torch.testing.assert_close(out.anchor_cost.double(), c, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(out.fused_scores.double(), fused, rtol=1e-4, atol=1e-4)
+
+
+def test_checkpoint_keeps_the_calibration_and_a_schema_1_file_loads_uncalibrated(tmp_path):
+    model = calibrated_model()
+    path = save_checkpoint(model, tmp_path / "m")
+    loaded = get_calibration(load_checkpoint(path))
+    for source, cal in FITTED.items():
+        assert loaded[source].default_lambda == cal.default_lambda
+        assert loaded[source].scale == pytest.approx(cal.scale) and loaded[source].offset == pytest.approx(cal.offset)
+    save_file(load_file(str(path)), str(path), metadata={"config": CFG.to_json(), "schema_version": "1"})
+    assert get_calibration(load_checkpoint(path)) == identity(model)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("onnx")
+    model = calibrated_model()
+    export_preset(model, out)
+    return model, out
+
+
+def test_exported_rule_graph_computes_with_the_calibration_and_records_its_lambda(exported):
+    model, out = exported
+    sess = ort.InferenceSession(str(out / "wote" / "rule.onnx"), providers=["CPUExecutionProvider"])
+    kw = example_inputs(CFG, "rule", batch=2)
+    got = sess.run(["anchor_cost"], {k: v.numpy() for k, v in kw.items()})[0]
+    with torch.no_grad():
+        want = model.graphs["rule"](**kw).anchor_cost.numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert default_lambda_from_meta(meta, "rule") == FITTED["rule"].default_lambda
+
+
+def test_service_serves_each_sources_calibrated_lambda_when_asked_and_the_contracts_otherwise(exported):
+    _, out = exported
+    for validated in (True, False):
+        api = ModelAPI("wote", Settings(model_dir=out, providers=["CPUExecutionProvider"], threads=1, grpc_port=0,
+                                        warmup=False, validated_lambda=validated))
+        api.setup()
+        for source, cal in FITTED.items():
+            want = cal.default_lambda if validated else 1.0
+            assert api.parse_parameters({"cost_source": source}).lam == want
+            assert api.parse_parameters({"cost_source": source, "lambda": 3.0}).lam == 3.0

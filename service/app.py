@@ -10,14 +10,19 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 
+from service import openapi
+from service.admission import Admission, Budget
 from service.deps import error_response
 from service.drain import Drain, DrainGate
 from service.errors import ApiError
+from service.fastpath import FastPath
+from service.grpc import server as grpc_serving
 from service.routes import ops, render, shm, v1, v2
 from service.runtime import Runtime
 from service.settings import Settings
 
 log = logging.getLogger("plans.app")
+LEAN_ROUTES = {("v1", "predict"): v1.handle, ("v1", "render"): render.handle, ("v2", "infer"): v2.handle_infer}
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
@@ -29,24 +34,46 @@ def create_app(settings: Settings) -> FastAPI:
         runtime = app.state.runtime
         try:
             await runtime.start()
+            grpc_server = await grpc_serving.start(runtime, app.state.drain)  # None when PLANS_GRPC_PORT=0
         except Exception as exc:  # a missing, truncated or altered graph: say so in one line, then fail startup
             log.error("startup refused: %s", exc)
+            logging.getLogger("uvicorn.error").addFilter(_AfterRefusal())
             raise
         try:
             yield
         finally:
+            await grpc_serving.stop(grpc_server)
             await runtime.stop()
 
-    app = FastAPI(title="plans", summary="PLAN-S style-conditioned BEV cost maps", lifespan=lifespan)
+    app = FastAPI(title="plans", summary="PLAN-S style-conditioned BEV cost maps", lifespan=lifespan,
+                  docs_url=None, redoc_url=None)  # served offline by service.openapi instead of from a CDN
     app.state.runtime = Runtime(settings)
     app.state.drain = Drain()  # set on SIGTERM by plans-serve: new requests 503 while admitted ones finish
+    # Starlette runs the last-added middleware first: FastPath (the lean inference routes) goes in first, so that
+    # DrainGate and Admission run in front of it as they do in front of FastAPI's routes.
+    app.add_middleware(FastPath, runtime=app.state.runtime, routes=LEAN_ROUTES)
     app.add_middleware(DrainGate, drain=app.state.drain)
-    for router in (v1.router, v2.router, v2.infer_router, shm.router, render.router, ops.router):
-        app.include_router(router)
+    budget = Budget(settings.max_connections, settings.max_inflight_bytes)  # added last: outermost, before any body
+    app.add_middleware(Admission, budget=budget, body_timeout_s=settings.body_timeout_s,
+                       max_body_bytes=settings.max_body_bytes, queue_full=app.state.runtime.queue_full)
+    routers = [v1.router, v2.router, v2.infer_router, shm.router, render.router, ops.router]
+    openapi.install(app, routers, token_set=settings.api_token is not None)
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(HTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     return app
+
+
+class _AfterRefusal(logging.Filter):
+    """On uvicorn's logger once startup was refused: drops its lifespan traceback and its "startup failed" line
+    (the "startup refused:" line said it all), then removes itself."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.ERROR:
+            return True
+        if str(record.msg).startswith("Application startup failed"):
+            logging.getLogger("uvicorn.error").removeFilter(self)
+        return False
 
 
 async def _api_error(request: Request, exc: ApiError) -> JSONResponse:

@@ -1,21 +1,30 @@
-"""Micro-batching: one batcher per model gathers compatible requests into one engine call in a worker thread.
+"""Micro-batching: one batcher per model gathers equal-key jobs into one engine call on its own inference thread.
 
-All the limits live in `BatchLimits`; `Batcher._collect` is the one function that applies them.
+The loop thread does all the bookkeeping (queue, deadlines, which jobs form the next batch); the inference
+thread only runs batches. One hand-off each way per batch: a `SimpleQueue.put` in, one `call_soon_threadsafe`
+out. Every request's timeout sits in one heap, watched by a single `loop.call_at` for the earliest.
+All the limits live in `BatchLimits`; `Batcher._take` is the one function that applies them.
 """
+
 from __future__ import annotations
 
 import asyncio
+import heapq
+import itertools
 import logging
+import queue
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from service.convert import cast
 from service.errors import ApiError, overloaded
-from service.model_api import Job, ModelAPI
-from service.settings import Settings
+from service.executor import Executor
+from service.model_api import Job, Params
 
 log = logging.getLogger("plans.batching")
 
@@ -30,18 +39,32 @@ class BatchLimits:
     timeout_s: float
 
     @classmethod
-    def from_settings(cls, s: Settings) -> BatchLimits:
+    def from_settings(cls, s) -> BatchLimits:
         return cls(s.max_batch_size, s.max_queue_delay_ms / 1000.0, s.queue_limit, s.request_timeout_s)
 
 
 @dataclass(frozen=True)
 class Answer:
-    """One job's outputs and where its time went."""
+    """One job's outputs, its parameters (they travel with the result), and where its time went."""
 
     arrays: dict[str, np.ndarray]
+    params: Params
     queue_s: float
     compute_s: float
-    batch_size: int
+    engine_batch: int  # samples in the engine call this job shared (the reply's batch_size is the job's own rows)
+
+    @property
+    def samples(self) -> int:
+        """The job's own rows: the reply's batch_size."""
+        return next(iter(self.arrays.values())).shape[0]
+
+    def outputs(self) -> dict[str, np.ndarray]:
+        """The outputs the request asked for, float outputs in its output dtype."""
+        want = np.dtype(self.params.output_dtype)
+        return {
+            n: cast(self.arrays[n], want) if self.arrays[n].dtype.kind == "f" else self.arrays[n]
+            for n in self.params.outputs
+        }
 
 
 @dataclass(eq=False)
@@ -49,116 +72,197 @@ class Pending:
     job: Job
     future: asyncio.Future
     enqueued: float = field(default_factory=time.perf_counter)
+    queued: bool = True  # still in the queue (False once taken into a batch, timed out or cancelled)
 
 
+Outcome = dict[str, np.ndarray] | ApiError  # what the inference thread hands back per job
 BatchObserver = Callable[[int, float, list[dict[str, np.ndarray]]], None]  # (samples, compute s, answers)
 
 
 class Batcher:
-    """Queue -> batches of equal-key jobs -> `api.run_jobs` in one worker thread -> each job's future."""
+    """Queue -> batches of equal-key jobs -> `executor.run` on one inference thread -> each job's future."""
 
-    def __init__(self, api: ModelAPI, limits: BatchLimits, observe: BatchObserver | None = None) -> None:
-        self.api, self.limits, self.observe = api, limits, observe
-        self._pending: list[Pending] = []
-        self._arrived = asyncio.Event()
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"plans-{api.name}")
-        self._task: asyncio.Task | None = None
+    def __init__(self, executor: Executor, limits: BatchLimits, observe: BatchObserver | None = None) -> None:
+        self.executor, self.limits, self.observe = executor, limits, observe
+        self.name = executor.name
+        self._queue: deque[Pending] = deque()
+        self._deadlines: list[tuple[float, int, Pending]] = []  # (loop time, tie-break, pending): a heap
+        self._seq = itertools.count()
+        self._timer: asyncio.TimerHandle | None = None
+        self._collect: asyncio.TimerHandle | None = None  # the head's max_queue_delay, when one is set
+        self._running: list[Pending] | None = None  # the batch on the inference thread
+        self._idle: asyncio.Future | None = None  # resolved when the running batch is answered (stop waits on it)
+        self._inbox: queue.SimpleQueue[list[Job] | None] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopping = False
 
     @property
     def queued(self) -> int:
-        return len(self._pending)
+        return len(self._queue)
 
     def start(self) -> None:
-        self._task = asyncio.get_running_loop().create_task(self._loop(), name=f"batcher-{self.api.name}")
+        self._loop = asyncio.get_running_loop()
+        self._thread = threading.Thread(target=self._work, name=f"plans-{self.name}", daemon=True)
+        self._thread.start()
 
     async def stop(self) -> None:
-        """Stop collecting, fail what still waits with 503, and let the running batch finish."""
-        if self._task is not None:
-            self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
-        for p in self._pending:
+        """Refuse new jobs, answer every queued one 503, let the batch in flight finish and be answered."""
+        self._stopping = True
+        for timer in (self._timer, self._collect):
+            if timer is not None:
+                timer.cancel()
+        while self._queue:
+            p = self._queue.popleft()
+            p.queued = False
             if not p.future.done():
-                p.future.set_exception(overloaded(f"{self.api.name}: the server is shutting down"))
-        self._pending.clear()
-        self._executor.shutdown(wait=True)
+                p.future.set_exception(overloaded(f"{self.name}: the server is shutting down"))
+        if self._running is not None:
+            self._idle = self._loop.create_future()
+            await self._idle
+        self._inbox.put(None)  # the thread ends after it; nobody waits for it on the loop
 
     async def submit(self, job: Job) -> Answer:
         """Queue a job and wait for its answer: 503 when the queue is full, 504 past the timeout."""
-        if len(self._pending) >= self.limits.queue_limit:
-            raise overloaded(f"{self.api.name}: {len(self._pending)} requests queued (queue_limit); retry shortly")
-        p = Pending(job, asyncio.get_running_loop().create_future())
-        self._pending.append(p)
-        self._arrived.set()
+        if self._stopping:
+            raise overloaded(f"{self.name}: the server is shutting down")
+        if len(self._queue) >= self.limits.queue_limit:
+            raise overloaded(f"{self.name}: {len(self._queue)} requests queued (queue_limit); retry shortly")
+        p = Pending(job, self._loop.create_future())
+        self._queue.append(p)
+        self._watch(p)
+        self._dispatch()
         try:
-            async with asyncio.timeout(self.limits.timeout_s):
-                return await asyncio.shield(p.future)
-        except TimeoutError:
-            raise ApiError(504, f"{self.api.name}: no answer within request_timeout_s={self.limits.timeout_s}") from None
+            return await p.future
         finally:
-            if not p.future.done():  # timed out or the client went away: drop it from the queue
-                p.future.cancel()
-                if p in self._pending:
-                    self._pending.remove(p)
+            if p.queued:  # cancelled (the client went away) before its batch: leave the queue
+                self._queue.remove(p)
+                p.queued = False
 
-    async def _loop(self) -> None:
-        while True:
-            if not self._pending:
-                self._arrived.clear()
-                await self._arrived.wait()
-                continue
-            batch = await self._collect()
-            if batch:
-                await self._execute(batch)
+    # -- the deadline heap ----------------------------------------------------------------------------
+    def _watch(self, p: Pending) -> None:
+        """Put the job's deadline (its own timeout, capped by request_timeout_s) in the heap; re-arm if earliest."""
+        deadline = self._loop.time() + self._timeout(p.job)
+        heapq.heappush(self._deadlines, (deadline, next(self._seq), p))
+        if self._timer is None or deadline < self._timer.when():
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer = self._loop.call_at(deadline, self._expire)
 
-    async def _collect(self) -> list[Pending]:
-        """Wait until the head's key has max_batch_size samples or its max_queue_delay is over; take them."""
-        if not self._pending:
-            return []
-        head = self._pending[0]
-        deadline = head.enqueued + self.limits.max_queue_delay_s
-        while self._samples(head.job.key) < self.limits.max_batch_size and (left := deadline - time.perf_counter()) > 0:
-            self._arrived.clear()
-            try:
-                async with asyncio.timeout(left):
-                    await self._arrived.wait()
-            except TimeoutError:
-                break
-            if head.future.done():  # the head left (timeout); start over with the new head
-                return []
-        taken, samples = [head], head.job.batch_size  # the head always goes, so the queue can never stall on it
-        for p in self._pending[1:]:
-            if p.job.key == head.job.key and samples + p.job.batch_size <= self.limits.max_batch_size and not p.future.done():
+    def _timeout(self, job: Job) -> float:
+        own = job.params.timeout_s
+        return min(own, self.limits.timeout_s) if own is not None else self.limits.timeout_s
+
+    def _expire(self) -> None:
+        """Answer 504 to every job past its deadline, then re-arm for the earliest one left."""
+        self._timer, now = None, self._loop.time()
+        while self._deadlines and (self._deadlines[0][0] <= now or self._deadlines[0][2].future.done()):
+            _, _, p = heapq.heappop(self._deadlines)
+            if not p.future.done():
+                if p.queued:
+                    self._queue.remove(p)
+                    p.queued = False
+                limit = self._timeout(p.job)
+                which = "request_timeout_s" if limit == self.limits.timeout_s else "the request's timeout"
+                p.future.set_exception(ApiError(504, f"{self.name}: no answer within {which}={limit:g} s"))
+        if self._deadlines and not self._stopping:
+            self._timer = self._loop.call_at(self._deadlines[0][0], self._expire)
+
+    # -- batches --------------------------------------------------------------------------------------
+    def _dispatch(self) -> None:
+        """Start the next batch if the engine is free and the head's batch is full or its delay is over."""
+        if self._running is not None or not self._queue or self._stopping:
+            return
+        head = self._queue[0]
+        wait = head.enqueued + self.limits.max_queue_delay_s - time.perf_counter()
+        if wait > 0 and self._samples(head.job.key) < self.limits.max_batch_size:
+            if self._collect is None:
+                self._collect = self._loop.call_later(wait, self._collected)
+            return
+        self._running = self._take()
+        self._inbox.put([p.job for p in self._running])
+
+    def _collected(self) -> None:
+        self._collect = None
+        self._dispatch()
+
+    def _take(self) -> list[Pending]:
+        """The head (it always goes, so the queue can never stall on it) and the equal-key jobs that fit beside it."""
+        if self._collect is not None:
+            self._collect.cancel()
+            self._collect = None
+        head = self._queue.popleft()
+        taken, samples, rest = [head], head.job.samples, deque()
+        for p in self._queue:
+            if p.future.done():  # cancelled a moment ago: its request is leaving
+                p.queued = False
+            elif p.job.key == head.job.key and samples + p.job.samples <= self.limits.max_batch_size:
                 taken.append(p)
-                samples += p.job.batch_size
-        self._pending = [p for p in self._pending if p not in taken and not p.future.done()]
+                samples += p.job.samples
+            else:
+                rest.append(p)
+        self._queue = rest
+        for p in taken:
+            p.queued = False
+            if p.job.hold is not None:  # the engine reads the job's feeds (maybe shared memory) until it is done
+                p.job.hold.acquire()
         return taken
 
     def _samples(self, key: tuple) -> int:
-        return sum(p.job.batch_size for p in self._pending if p.job.key == key)
+        return sum(p.job.samples for p in self._queue if p.job.key == key)
 
-    def _run(self, jobs: list[Job]) -> tuple[list[dict[str, np.ndarray]], float]:
-        """Worker thread: one engine call for the jobs, timed, observed for the metrics."""
-        start = time.perf_counter()
-        answers = self.api.run_jobs(jobs)
-        compute = time.perf_counter() - start
-        if self.observe is not None:
-            self.observe(sum(j.batch_size for j in jobs), compute, answers)
-        return answers, compute
+    def _finished(self, outcomes: list[Outcome], compute: float, started: float) -> None:
+        """Loop thread: answer the batch's futures (those still waiting), then start the next batch."""
+        batch, self._running = self._running, None
+        samples = sum(p.job.samples for p in batch)
+        for p, outcome in zip(batch, outcomes, strict=True):
+            if p.job.hold is not None:
+                p.job.hold.release()
+            if p.future.done():  # timed out or cancelled while its batch ran
+                continue
+            if isinstance(outcome, ApiError):
+                p.future.set_exception(outcome)
+            else:
+                p.future.set_result(Answer(outcome, p.job.params, started - p.enqueued, compute, samples))
+        while self._deadlines and self._deadlines[0][2].future.done():  # keep the heap to what still waits
+            heapq.heappop(self._deadlines)
+        if self._idle is not None and not self._idle.done():
+            self._idle.set_result(None)
+        self._dispatch()
 
-    async def _execute(self, batch: list[Pending]) -> None:
-        """Run one batch in the worker thread; a failure fails only this batch's requests."""
-        start = time.perf_counter()
-        jobs = [p.job for p in batch]
+    # -- the inference thread -------------------------------------------------------------------------
+    def _work(self) -> None:
+        while (jobs := self._inbox.get()) is not None:
+            started = time.perf_counter()
+            outcomes = self._run(jobs)
+            compute = time.perf_counter() - started
+            answered = [(j, o) for j, o in zip(jobs, outcomes, strict=True) if not isinstance(o, ApiError)]
+            if self.observe is not None and answered:
+                self.observe(sum(j.samples for j, _ in answered), compute, [o for _, o in answered])
+            try:
+                self._loop.call_soon_threadsafe(self._finished, outcomes, compute, started)
+            except RuntimeError:  # the loop is closed: nobody is left to answer
+                return
+
+    def _run(self, jobs: list[Job]) -> list[Outcome]:
+        """One engine call for the jobs; if it fails, each job alone, so that only a failing job gets the error."""
         try:
-            answers, compute = await asyncio.get_running_loop().run_in_executor(self._executor, self._run, jobs)
-        except Exception as exc:  # the engine failed on this batch: its requests get 503, the next batch runs
-            log.exception("%s: batch of %d failed", self.api.name, len(jobs))
-            error = exc if isinstance(exc, ApiError) else overloaded(f"{self.api.name}: inference failed for this batch ({type(exc).__name__}: {exc})")
-            for p in batch:
-                if not p.future.done():
-                    p.future.set_exception(error)
-            return
-        samples = sum(j.batch_size for j in jobs)
-        for p, arrays in zip(batch, answers):
-            if not p.future.done():
-                p.future.set_result(Answer(arrays, start - p.enqueued, compute, samples))
+            answers = self.executor.run(jobs)
+        except Exception as exc:
+            if len(jobs) == 1:
+                return [self._failure(exc, jobs[0])]
+            log.warning("%s: batch of %d failed (%s); running its jobs one by one", self.name, len(jobs), _line(exc))
+            return [outcome for job in jobs for outcome in self._run([job])]
+        return answers
+
+    def _failure(self, exc: Exception, job: Job) -> ApiError:
+        """An ApiError as it is; anything else a 500 without the engine's internals (they go to the log, one line)."""
+        if isinstance(exc, ApiError):
+            return exc
+        log.error("%s: inference failed on %s (%d samples): %s", self.name, job.graph, job.samples, _line(exc))
+        return ApiError(500, f"{self.name}: inference failed for this request; the server log has the cause")
+
+
+def _line(exc: Exception) -> str:
+    """An exception as one log line (ONNX Runtime's messages span several)."""
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"

@@ -1,7 +1,13 @@
-"""`plans-serve`: run the service under uvicorn (settings from flags, else `PLANS_*` environment)."""
+"""`plans-serve`: run the service under uvicorn (settings from flags, else `PLANS_*` environment).
+
+`--workers N` runs N worker processes on the port (service/workers.py; by default one per core on CPU, one with
+a GPU). SIGTERM drains (service/drain.py): the listening socket closes, every request begun is answered, and
+the exit status is 0.
+"""
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import os
 import signal
@@ -11,66 +17,115 @@ from types import FrameType
 
 import uvicorn
 from pydantic import ValidationError
+from uvicorn.protocols.http.auto import AutoHTTPProtocol
 
+from model.cli import HelpFormatter
+from service import workers
+from service.admission import PROBE_ROOM, header_deadline
 from service.app import LOG_FORMAT, create_app
-from service.drain import Drain
+from service.drain import Drain, busy_connections, counting_protocol
+from service.engine import select_providers, usable_providers
+from service.model_api import ModelAPI
 from service.settings import Settings
 
 log = logging.getLogger("plans.cli")
-STARTUP_FAILURE = 3  # uvicorn's exit status when the app's startup fails
-EXIT_GRACE_S = 1.0  # after the drain: how long uvicorn may take to close connections
+EXIT_GRACE_S = 1.0  # after the drain: how long uvicorn may take to close connections before it cancels requests
+LOOP = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio"  # uvicorn[standard] ships it: measured faster
 
 
 class DrainingServer(uvicorn.Server):
-    """uvicorn whose first SIGTERM drains (new requests 503, admitted ones finish), then exits 0 within drain_timeout_s."""
+    """uvicorn whose first SIGTERM drains: it stops listening, answers every request begun, and exits 0 within
+    drain_timeout_s. A second signal, or SIGINT, stops at once. A worker also drains when its supervisor is gone."""
 
-    def __init__(self, config: uvicorn.Config, drain: Drain, drain_timeout_s: float) -> None:
+    def __init__(self, config: uvicorn.Config, drain: Drain, drain_timeout_s: float, parent: int | None = None) -> None:
         super().__init__(config)
-        self.drain, self.drain_timeout_s = drain, drain_timeout_s
-        self.drain_deadline: float | None = None
+        self.drain, self.drain_timeout_s, self.parent = drain, drain_timeout_s, parent
+        self.deadline: float | None = None
+        self.listening = True
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        if sig == signal.SIGTERM and self.drain_deadline is None:  # a second signal stops at once
-            self.drain_deadline = time.monotonic() + self.drain_timeout_s
-            self.drain.draining = True
-            log.info("SIGTERM: draining %d request(s) in flight, at most %g s", self.drain.inflight, self.drain_timeout_s)
+        if sig == signal.SIGTERM and self.deadline is None:  # runs between two bytecodes: just note it
+            self.deadline = time.monotonic() + self.drain_timeout_s
+            self.drain.begin()
             return
         super().handle_exit(sig, frame)
 
     async def on_tick(self, counter: int) -> bool:
-        if self.drain_deadline is not None and not self.should_exit and (self.drain.idle or time.monotonic() >= self.drain_deadline):
-            log.info("drained (%d request(s) still in flight): exiting", self.drain.inflight)
-            self.should_exit = True
+        if self.parent is not None and self.deadline is None and os.getppid() != self.parent:
+            log.warning("the supervisor is gone: draining")
+            self.handle_exit(signal.SIGTERM, None)
+        if self.deadline is not None and not self.should_exit:
+            self.drain_step()
         return await super().on_tick(counter)
+
+    def drain_step(self) -> None:
+        """Stop listening (once), then exit when nothing begun is left, or at the deadline."""
+        busy = busy_connections(self.server_state.connections)
+        if self.listening:
+            for server in getattr(self, "servers", []):
+                server.close()  # new connections are refused: clients and load balancers go elsewhere
+            self.listening = False
+            log.info("SIGTERM: stopped listening; draining %d connection(s) with a request begun, %d call(s) in the "
+                     "app, at most %g s", busy, self.drain.inflight, self.drain_timeout_s)
+        if (busy == 0 and self.drain.inflight == 0) or time.monotonic() >= self.deadline:
+            log.info("drained (%d request(s) still in flight): exiting", busy)
+            self.should_exit = True
+
+
+def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: bool) -> None:
+    """One server process: alone, or one worker of `--workers` (its own SO_REUSEPORT socket on the port)."""
+    app = create_app(settings)
+    protocol = counting_protocol(header_deadline(AutoHTTPProtocol, settings.body_timeout_s))
+    config = uvicorn.Config(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=EXIT_GRACE_S,
+                            http=protocol, loop=LOOP, limit_concurrency=settings.max_connections + PROBE_ROOM)
+    server = DrainingServer(config, app.state.drain, settings.drain_timeout_s, os.getppid() if worker else None)
+    server.run(sockets=[workers.reuse_port_socket(host, port)] if worker else None)
+    if not server.started:
+        sys.exit(workers.STARTUP_FAILURE)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--models", help="comma-separated presets (default: wote,resworld)")
-    parser.add_argument("--model-dir", help="exported graphs (default: models)")
-    parser.add_argument("--workers", type=int, default=1, help="uvicorn worker processes, each loading every model")
-    parser.add_argument("--log-level", default="info")
+    parser = argparse.ArgumentParser(prog="plans-serve", description=__doc__, formatter_class=HelpFormatter)
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (HTTP, and gRPC unless told otherwise)")
+    parser.add_argument("--port", type=int, default=8000, help="HTTP port")
+    parser.add_argument("--models", help="comma-separated presets (default: PLANS_MODELS, else wote,resworld)")
+    parser.add_argument("--model-dir", help="exported graphs (default: PLANS_MODEL_DIR, else models)")
+    parser.add_argument("--workers", type=int, help="worker processes on the port, each loading every model "
+                        "(default: one per core on CPU, 1 with a GPU)")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # one of --workers' processes
+    parser.add_argument("--log-level", default="info", help="uvicorn's and the service's log level")
     args = parser.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers: expected at least 1, got {args.workers}")
     for flag, env in (("models", "PLANS_MODELS"), ("model_dir", "PLANS_MODEL_DIR")):
         if getattr(args, flag):
             os.environ[env] = getattr(args, flag)
+    os.environ.setdefault("PLANS_GRPC_HOST", args.host)  # gRPC listens where HTTP does unless told otherwise
     try:
         settings = Settings()  # fail here, with the message, rather than inside each worker
-    except ValidationError as exc:
-        sys.exit(f"plans-serve: invalid settings:\n{exc}")
+    except ValidationError as exc:  # one line per bad setting; inputs are hidden (a token must not be echoed)
+        lines = [f"plans-serve: invalid setting {'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()]
+        sys.exit("\n".join(lines))
     logging.basicConfig(level=args.log_level.upper(), format=LOG_FORMAT)
-    if args.workers > 1:  # uvicorn's own workers: SIGTERM stops accepting and finishes what is in flight
-        uvicorn.run("service.app:create_app_from_env", factory=True, host=args.host, port=args.port, workers=args.workers,
-                    log_level=args.log_level, timeout_graceful_shutdown=settings.drain_timeout_s)
+    count = 1 if args.worker else args.workers or workers.default_workers(settings.providers or usable_providers())
+    if count == 1:
+        serve_one(settings, args.host, args.port, args.log_level, args.worker)
         return
-    app = create_app(settings)
-    config = uvicorn.Config(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=EXIT_GRACE_S)
-    server = DrainingServer(config, app.state.drain, settings.drain_timeout_s)
-    server.run()
-    if not server.started:
-        sys.exit(STARTUP_FAILURE)
+    try:  # a missing or altered graph is refused here, in one line, rather than once by each worker
+        for model in settings.models:
+            ModelAPI(model, settings).check_files(quiet=True)
+    except Exception as exc:
+        log.error("startup refused: %s", exc)
+        sys.exit(workers.STARTUP_FAILURE)
+    # the providers are resolved here, once: the workers get what runs, and a skipped one is warned of in one line
+    os.environ["PLANS_PROVIDERS"] = ",".join(select_providers(settings.providers or usable_providers()))
+    try:
+        status = workers.serve(count, args.host, args.port, args.log_level, settings.drain_timeout_s,
+                               threads_set="PLANS_THREADS" in os.environ)
+    except OSError as exc:  # the port is taken, or the host is not ours
+        sys.exit(f"plans-serve: cannot listen on {args.host}:{args.port}: {exc.strerror}")
+    sys.exit(status)
 
 
 if __name__ == "__main__":

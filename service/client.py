@@ -8,46 +8,116 @@ from __future__ import annotations
 
 import secrets
 from multiprocessing import shared_memory
+from pathlib import Path
 from typing import Any
 
 import httpx
 import msgpack
 import numpy as np
 
+from model.contract import INPUT_NAMES, PARAMETERS
 from service import codec
+from service.errors import ApiError
 
-PARAMETER_NAMES = {"lam": "lambda", "cost_source": "cost_source", "outputs": "outputs", "output_dtype": "output_dtype"}
+PARAMETER_NAMES = {"lam": "lambda"} | {p: p for p in PARAMETERS}  # keyword -> wire name (`lambda` is a keyword)
+INPUTS = tuple(n for n in INPUT_NAMES if n != "lam")  # lam travels as the `lambda` parameter
+INPUT_DTYPES = {n: np.dtype(np.uint8 if n == "semantic" else np.float32) for n in INPUTS}  # the contract's
+DEFAULT_URL = "http://127.0.0.1:8000"
 
 
 class PredictError(RuntimeError):
-    """The server refused a request: its status and message."""
+    """The server refused a request (its status and message), or no answer came (status None, the cause)."""
 
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(f"{status}: {message}")
+    def __init__(self, status: int | None, message: str) -> None:
+        super().__init__(f"{status}: {message}" if status is not None else message)
         self.status, self.message = status, message
 
 
+def base_url(url: str) -> str:
+    """`http://host:port`, `host:port` (tritonclient's form) or either ending in `/v1` -> the server's root URL."""
+    text = url.strip()
+    text = (text if "://" in text else "http://" + text).rstrip("/")
+    try:
+        parsed = httpx.URL(text)
+    except httpx.InvalidURL:
+        parsed = httpx.URL()
+    if parsed.scheme not in ("http", "https") or not parsed.host:
+        raise ValueError(f"url: expected http://host:port, https://host:port or host:port, got {url!r}")
+    return text.removesuffix("/v1")
+
+
+def wire_array(name: str, value: Any) -> np.ndarray:
+    """An input as the server would take it: its contract dtype kept, other numbers cast as the server casts
+    nested lists (through float64: floats to float32, integers in range to uint8); ValueError otherwise."""
+    arr, want = np.asarray(value), INPUT_DTYPES[name]
+    if arr.dtype == want or (name == "bev" and arr.dtype == np.float16):
+        return arr
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: expected numbers ({want.name}), got dtype {arr.dtype.name}")
+    wide = arr.astype(np.float64)
+    if want.kind == "u":
+        info = np.iinfo(want)
+        if wide.size and (np.any(wide != np.round(wide)) or wide.min() < info.min or wide.max() > info.max):
+            raise ValueError(f"{name}: expected integers in [{info.min}, {info.max}] for {want.name}")
+    return wide.astype(want)
+
+
 def request_body(kwargs: dict[str, Any]) -> bytes:
-    """Keyword arrays and parameters (`lam`, `cost_source`, `outputs`, `output_dtype`) -> a msgpack body."""
+    """Keyword arrays and parameters (`lam`, `cost_source`, `outputs`, `output_dtype`) -> a msgpack body.
+
+    A keyword that is neither an input nor a parameter is refused here, before anything is sent.
+    """
+    unknown = sorted(set(kwargs) - set(INPUTS) - set(PARAMETER_NAMES))
+    if unknown:
+        raise TypeError(f"predict() got an unknown argument {unknown[0]!r}; inputs: {', '.join(INPUTS)}; "
+                        f"parameters: {', '.join(k for k in PARAMETER_NAMES if k != 'lambda')}")
     params = {PARAMETER_NAMES[k]: (list(v) if k == "outputs" else v) for k, v in kwargs.items() if k in PARAMETER_NAMES and v is not None}
-    inputs = {k: v if isinstance(v, dict) else codec.encode_tensor(np.asarray(v), codec.MSGPACK) for k, v in kwargs.items() if k not in PARAMETER_NAMES}
+    inputs = {k: v if isinstance(v, dict) else codec.encode_tensor(wire_array(k, v), codec.MSGPACK)
+              for k, v in kwargs.items() if k in INPUTS}  # a dict is a shared-memory reference from `place`
     return msgpack.packb({"inputs": inputs, "parameters": params}, use_bin_type=True)
+
+
+def load_request(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """A v1 request file (msgpack or JSON, e.g. from `plans example`) -> (arrays, parameters) as `predict`'s
+    keywords: `client.predict(model, **arrays, **parameters)`. ValueError naming the file if it is no request."""
+    body = Path(path).read_bytes()
+    fmt = codec.JSON if body.lstrip()[:1] == b"{" else codec.MSGPACK  # a msgpack map never starts with '{'
+    try:
+        inputs, parameters = codec.request_parts(codec.load_body(body, fmt))
+        arrays = codec.decode_inputs(inputs, max_bytes=len(body))  # a tensor cannot hold more than its file
+    except ApiError as exc:
+        raise ValueError(f"{path}: {exc.message}") from None
+    if parameters is not None and not isinstance(parameters, dict):
+        raise ValueError(f"{path}: parameters: expected a map, got {type(parameters).__name__}")
+    keyword = {wire: kw for kw, wire in PARAMETER_NAMES.items() if kw != wire}  # `lambda` -> `lam`
+    return arrays, {keyword.get(name, name): value for name, value in (parameters or {}).items()}
 
 
 def read_response(response: httpx.Response) -> dict[str, np.ndarray]:
     """A predict response -> its outputs as numpy arrays (PredictError for an error status)."""
-    if response.status_code != 200:
-        try:
-            message = response.json()["error"]
-        except (ValueError, KeyError):
-            message = response.text
-        raise PredictError(response.status_code, message)
+    raise_for_error(response)
     return codec.decode_outputs(msgpack.unpackb(response.content, raw=False)["outputs"])
 
 
+def raise_for_error(response: httpx.Response) -> None:
+    """PredictError with the server's `{"error": ...}` message (or its text) unless the status is 200."""
+    if response.status_code == 200:
+        return
+    try:
+        message = response.json()["error"]
+    except (ValueError, KeyError, TypeError):
+        message = response.text
+    raise PredictError(response.status_code, message)
+
+
+def transport_error(method: str, url: str, exc: Exception) -> PredictError:
+    """A request that got no answer: the URL and the cause, as the client's own error."""
+    return PredictError(None, f"{method} {url}: no answer ({type(exc).__name__}: {exc})")
+
+
 class _Base:
-    def __init__(self, url: str = "http://127.0.0.1:8000", token: str | None = None) -> None:
-        self.url = url.rstrip("/")
+    def __init__(self, url: str = DEFAULT_URL, token: str | None = None) -> None:
+        self.url = base_url(url)
         self.headers = {"Content-Type": codec.MSGPACK, "Accept": codec.MSGPACK}
         if token:
             self.headers["Authorization"] = f"Bearer {token}"
@@ -59,13 +129,20 @@ class _Base:
 class Client(_Base):
     """Synchronous client; one connection pool, reused across calls."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 30.0) -> None:
+    def __init__(self, url: str = DEFAULT_URL, token: str | None = None, timeout: float = 30.0) -> None:
         super().__init__(url, token)
         self.http = httpx.Client(timeout=timeout)
 
     def predict(self, model: str, **kwargs: Any) -> dict[str, np.ndarray]:
         """Arrays by input name plus parameters (lam=, cost_source=, outputs=, output_dtype=) -> outputs."""
-        return read_response(self.http.post(self._path(model), content=request_body(kwargs), headers=self.headers))
+        return read_response(self.post(self._path(model), content=request_body(kwargs), headers=self.headers))
+
+    def post(self, url: str, **kwargs: Any) -> httpx.Response:
+        """POST through the pool; a transport failure (refused, timed out, bad URL) is a PredictError."""
+        try:
+            return self.http.post(url, **kwargs)
+        except (httpx.HTTPError, httpx.InvalidURL) as exc:
+            raise transport_error("POST", url, exc) from exc
 
     def shared_memory(self, name: str, byte_size: int) -> SharedArrays:
         """A new POSIX shared-memory object of `byte_size` bytes, registered with the server as region `name`."""
@@ -84,13 +161,18 @@ class Client(_Base):
 class AsyncClient(_Base):
     """Asynchronous client for asyncio callers."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 30.0) -> None:
+    def __init__(self, url: str = DEFAULT_URL, token: str | None = None, timeout: float = 30.0) -> None:
         super().__init__(url, token)
         self.http = httpx.AsyncClient(timeout=timeout)
 
     async def predict(self, model: str, **kwargs: Any) -> dict[str, np.ndarray]:
         """As `Client.predict`, awaited."""
-        return read_response(await self.http.post(self._path(model), content=request_body(kwargs), headers=self.headers))
+        url, body = self._path(model), request_body(kwargs)
+        try:
+            response = await self.http.post(url, content=body, headers=self.headers)
+        except (httpx.HTTPError, httpx.InvalidURL) as exc:
+            raise transport_error("POST", url, exc) from exc
+        return read_response(response)
 
     async def aclose(self) -> None:
         await self.http.aclose()
@@ -117,9 +199,8 @@ class SharedArrays:
             raise
 
     def _post(self, path: str, body: dict | None = None) -> None:
-        r = self.client.http.post(f"{self.client.url}/v2/systemsharedmemory/{path}", json=body, headers={k: v for k, v in self.client.headers.items() if k == "Authorization"})
-        if r.status_code != 200:
-            raise PredictError(r.status_code, r.json().get("error", r.text) if r.headers.get("content-type") == "application/json" else r.text)
+        auth = {k: v for k, v in self.client.headers.items() if k == "Authorization"}
+        raise_for_error(self.client.post(f"{self.client.url}/v2/systemsharedmemory/{path}", json=body, headers=auth))
 
     def place(self, **arrays: np.ndarray) -> dict[str, dict[str, Any]]:
         """Copy the arrays into the region back to back (from offset 0) -> {name: {"shm", "offset", "dtype", "shape"}}."""

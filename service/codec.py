@@ -1,29 +1,34 @@
 """The v1 wire codec: msgpack or JSON bodies, tensors `{"dtype", "shape", "data"}` (little-endian, C order).
 
 A tensor's bytes come from one place, `tensor_buffer`: inline msgpack bin, base64 text, or a range of a
-registered shared-memory region (`{"dtype", "shape", "shm": REGION, "offset": N}`, read as a view on the
-mapping). Sizes are checked from the declared header before any array is built. This module has no
+registered shared-memory region (`{"dtype", "shape", "shm": REGION, "offset": N}`, copied out of it
+through its descriptor: service/shm.py). Sizes are checked from the declared header before any array is built. This module has no
 FastAPI in it; the client reuses it.
 """
 from __future__ import annotations
 
-import base64
 import binascii
 import json
 import math
+from itertools import chain
 from typing import Any
 
 import msgpack
 import numpy as np
+import orjson
 
+from model.contract import INPUT_NAMES
+from model.contract import WIRE_DTYPES as WIRE_DTYPE_NAMES
 from service.errors import ApiError, bad_request, unprocessable
 from service.shm import Lease, count
 
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MEDIA_TYPES = {MSGPACK: MSGPACK, "application/x-msgpack": MSGPACK, JSON: JSON}
-WIRE_DTYPES = {name: np.dtype(name).newbyteorder("<") for name in ("float32", "float16", "uint8", "int64")}
+WIRE_DTYPES = {name: np.dtype(name).newbyteorder("<") for name in WIRE_DTYPE_NAMES}
 MAX_RANK = 8
+BASE64, LIST = "base64", "list"  # v1 JSON answers: tensors as base64 maps or nested lists
+OUTPUT_FORMATS = (BASE64, LIST)
 LIST_DTYPE = np.dtype("float64")  # nested lists decode to float64; the model API casts them to the graph's dtype
 
 
@@ -54,10 +59,114 @@ def unique_map(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     return out
 
 
-def load_body(body: bytes, fmt: str) -> dict[str, Any]:
-    """Parse a request body into a map, or 400 naming the format (or the key given twice)."""
+# -- structure bounds: what a valid request needs, so that no body can cost much more than its size ---------------
+MAX_MAP_ITEMS = 2 * len(INPUT_NAMES)  # the largest map of a request is `inputs`: 9 names, and room to name a bad one
+MAX_ARRAY_ITEMS = 2 * MAX_RANK  # msgpack arrays are shapes and output lists: tensors travel as bin
+MAX_CONTAINERS = 8 * MAX_MAP_ITEMS  # maps and arrays in one body: a map and a shape per tensor, with room to spare
+JSON_SCAN_BYTES = 256 << 10  # a JSON body smaller than this costs little whatever it holds: not scanned
+JSON_MAX_ITEMS = 1 << 21  # values and lists in one JSON body: at <= 32 bytes each as Python objects, 64 MiB at most
+
+
+class Bounded:
+    """Decoder hooks that count the maps (and msgpack arrays) of one body and stop it past MAX_CONTAINERS."""
+
+    def __init__(self) -> None:
+        self.containers = 0
+
+    def _count(self) -> None:
+        self.containers += 1
+        if self.containers > MAX_CONTAINERS:
+            raise bad_request(f"body: more than {MAX_CONTAINERS} maps or arrays; a request has a few per tensor "
+                              "(in msgpack tensors travel as bin)")
+
+    def map(self, pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+        self._count()
+        return unique_map(pairs)
+
+    def array(self, items: list) -> list:
+        self._count()
+        return items
+
+
+def load_msgpack(body: bytes | bytearray) -> object:
+    """msgpack with every container bounded before it is built: a lying length fails at once, not after N items."""
+    hooks = Bounded()
     try:
-        obj = msgpack.unpackb(body, raw=False, object_pairs_hook=unique_map) if fmt == MSGPACK else json.loads(body, object_pairs_hook=unique_map)
+        return msgpack.unpackb(body, raw=False, object_pairs_hook=hooks.map, list_hook=hooks.array,
+                               max_map_len=MAX_MAP_ITEMS, max_array_len=MAX_ARRAY_ITEMS, max_ext_len=0)
+    except ValueError as exc:
+        if "exceeds max_" in str(exc):  # msgpack's message names its own parameter: say what it means here
+            raise bad_request(f"body: a msgpack map over {MAX_MAP_ITEMS} entries or array over {MAX_ARRAY_ITEMS} "
+                              f"items ({exc}); tensors travel as bin, nested lists are for JSON") from None
+        raise
+
+
+def load_json(body: bytes | bytearray | memoryview) -> object:
+    """JSON within the bounds: values and lists counted from the bytes before the parse, maps during it."""
+    check_json_size(body)
+    return json.loads(body, object_pairs_hook=Bounded().map)
+
+
+def check_json_size(body: bytes | bytearray | memoryview) -> None:
+    """Count the values and lists a large JSON body can build, from its bytes, before it is parsed (413 past).
+
+    Every value after a container's first needs a comma and every list a bracket (the parser bounds the
+    depth), so `,` and `[` bound them, in two vectorised passes over the bytes; maps are counted by the hook.
+    """
+    if len(body) < JSON_SCAN_BYTES:
+        return
+    raw, items = np.frombuffer(body, np.uint8), 0
+    for start in range(0, raw.size, JSON_SCAN_BYTES):  # by blocks: the comparisons' temporaries stay small
+        block = raw[start:start + JSON_SCAN_BYTES]
+        items += int(np.count_nonzero(block == ord(","))) + int(np.count_nonzero(block == ord("[")))
+    if items > JSON_MAX_ITEMS:
+        raise ApiError(413, f"body: {items} JSON values and lists, over the {JSON_MAX_ITEMS} one body may hold; "
+                            "send large tensors as base64 (v1), binary data (V2) or msgpack")
+
+
+def flat_numbers(field: str, values: list, integers: bool = False) -> tuple[list, tuple[int, ...]]:
+    """A nested list's numbers in C order and its shape, checked level by level before any array is built.
+
+    Rows of one length, at most MAX_RANK levels, numbers only: no strings, null or bools (numpy would make
+    True a 1), and integers only where `integers` (numpy would make 1.7 a 1).
+    """
+    shape, level = [len(values)], values
+    while level and type(level[0]) is list:
+        if set(map(type, level)) != {list}:
+            raise unprocessable(f"{field}: nested list mixes lists and numbers at depth {len(shape)}")
+        lengths = set(map(len, level))
+        if len(lengths) != 1:
+            raise unprocessable(f"{field}: nested list is ragged (rows of different lengths)")
+        shape.append(lengths.pop())
+        if len(shape) > MAX_RANK:
+            raise unprocessable(f"{field}: nested list must hold only numbers, at most {MAX_RANK} levels deep")
+        level = list(chain.from_iterable(level))
+    wrong = set(map(type, level)) - ({int} if integers else {int, float})
+    if wrong:
+        found = ", ".join(sorted(t.__name__ for t in wrong))
+        raise unprocessable(f"{field}: expected only {'integers' if integers else 'numbers'}, found {found}")
+    return level, tuple(shape)
+
+
+def numbers_array(field: str, values: list, dtype: np.dtype) -> np.ndarray:
+    """Checked numbers (`flat_numbers`) as a 1-D array of `dtype`; integers must fit it."""
+    arr = np.array(values)  # int64 or float64; object for integers past 64 bits
+    if arr.dtype.kind not in "iuf":
+        raise unprocessable(f"{field}: a number is past the 64-bit range")
+    if dtype.kind in "iu" and arr.size:
+        info = np.iinfo(dtype)
+        if arr.min() < info.min or arr.max() > info.max:
+            raise unprocessable(f"{field}: integers must lie in [{info.min}, {info.max}] for {dtype.name}")
+    return arr.astype(dtype, copy=False)
+
+
+def load_body(body: bytes | bytearray, fmt: str) -> dict[str, Any]:
+    """Parse a request body into a map within the structure bounds, or 400 naming the format (or the bound)."""
+    try:
+        if fmt == MSGPACK:
+            obj = load_msgpack(body)
+        else:
+            obj = load_json(body)
     except ApiError:
         raise
     except Exception as exc:  # msgpack and json raise several types for malformed input
@@ -65,6 +174,14 @@ def load_body(body: bytes, fmt: str) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise bad_request(f"body: expected a map with 'inputs' and optional 'parameters', got {type(obj).__name__}")
     return obj
+
+
+def body_too_large(size: int | None, limit: int) -> ApiError:
+    """The 413 for a body past the limit: the setting to raise, by how much, and the cheaper way (float16 bev)."""
+    need = f"{size} bytes, " if size is not None else ""
+    hint = f"; raise it to at least {size}" if size is not None else ""
+    return ApiError(413, f"body: {need}over max_body_bytes={limit} (PLANS_MAX_BODY_BYTES){hint}, "
+                         "or send bev as float16 (half its bytes)")
 
 
 def request_parts(body: dict[str, Any]) -> tuple[object, object]:
@@ -77,7 +194,7 @@ def request_parts(body: dict[str, Any]) -> tuple[object, object]:
 
 def dump_body(obj: dict[str, Any], fmt: str) -> bytes:
     """Serialize a response map (its tensors already encoded for `fmt`)."""
-    return msgpack.packb(obj, use_bin_type=True) if fmt == MSGPACK else json.dumps(obj, separators=(",", ":")).encode()
+    return msgpack.packb(obj, use_bin_type=True) if fmt == MSGPACK else orjson.dumps(obj)
 
 
 def checked_nbytes(field: str, dtype: object, shape: object, max_bytes: int) -> tuple[np.dtype, tuple[int, ...], int]:
@@ -91,7 +208,8 @@ def checked_nbytes(field: str, dtype: object, shape: object, max_bytes: int) -> 
     wire = WIRE_DTYPES[dtype]
     extent = wire.itemsize * math.prod(max(d, 1) for d in shape)  # Python ints: no overflow; a 0 dim hides no absurd other
     if extent > max_bytes:
-        raise ApiError(413, f"{field}.shape: {list(shape)} {dtype} declares up to {extent} bytes, over the limit of {max_bytes}")
+        raise ApiError(413, f"{field}.shape: {list(shape)} {dtype} declares up to {extent} bytes, "
+                            f"over PLANS_MAX_BODY_BYTES={max_bytes}")
     return wire, tuple(shape), wire.itemsize * math.prod(shape)
 
 
@@ -104,39 +222,37 @@ def array_from_buffer(field: str, dtype: np.dtype, shape: tuple[int, ...], nbyte
     return arr
 
 
-def tensor_buffer(field: str, tensor: dict[str, Any], nbytes: int, shm: Lease | None = None) -> bytes | memoryview:
-    """The raw bytes of a tensor: a msgpack bin, base64 text, or `nbytes` at `offset` of region `shm` (a view)."""
+def tensor_buffer(field: str, tensor: dict[str, Any], nbytes: int,
+                  shm: Lease | None = None) -> bytes | memoryview | np.ndarray:
+    """The raw bytes of a tensor: a msgpack bin, base64 text, or `nbytes` at `offset` of region `shm` (copied)."""
     if "shm" in tensor:
         if "data" in tensor:
             raise bad_request(f"{field}: give data or shm, not both")
         offset = count(f"{field}.offset", tensor.get("offset", 0), 0)
-        return (shm or Lease(None)).view(f"{field}.shm", tensor["shm"], offset, nbytes)
+        return (shm or Lease(None)).read(f"{field}.shm", tensor["shm"], offset, nbytes)
     data = tensor.get("data")
     if isinstance(data, (bytes, bytearray)):
         return data
     if isinstance(data, str):
         try:
-            return base64.b64decode(data, validate=True)
+            return binascii.a2b_base64(data, strict_mode=True)  # one bytes object, which the array then views
         except (binascii.Error, ValueError):
             raise bad_request(f"{field}.data: not valid base64") from None
     raise bad_request(f"{field}.data: expected bytes (msgpack bin) or base64 text, got {type(data).__name__}")
 
 
-def array_from_list(field: str, values: list) -> np.ndarray:
-    """A nested list of numbers as float64 (the model API casts it to the graph's dtype)."""
-    try:
-        arr = np.array(values)
-    except ValueError:
-        raise unprocessable(f"{field}: nested list is ragged (rows of different lengths)") from None
-    if arr.dtype.kind not in "iuf" or arr.ndim > MAX_RANK:
-        raise unprocessable(f"{field}: nested list must hold only numbers, at most {MAX_RANK} levels deep")
-    return arr.astype(LIST_DTYPE, copy=False)
+def array_from_list(field: str, values: list, max_bytes: int) -> np.ndarray:
+    """A nested list of numbers as float64 (the model API casts it to the graph's dtype), sized before it is built."""
+    numbers, shape = flat_numbers(field, values)
+    if len(numbers) * LIST_DTYPE.itemsize > max_bytes:
+        raise ApiError(413, f"{field}: {len(numbers)} numbers, over the limit of {max_bytes} bytes as float64")
+    return numbers_array(field, numbers, LIST_DTYPE).reshape(shape)
 
 
 def decode_tensor(field: str, tensor: object, max_bytes: int, shm: Lease | None = None) -> np.ndarray:
     """One wire tensor -> numpy: a typed `{"dtype", "shape", "data" | "shm"}` map or a nested list of numbers."""
     if isinstance(tensor, list):
-        return array_from_list(field, tensor)
+        return array_from_list(field, tensor, max_bytes)
     if not isinstance(tensor, dict):
         raise bad_request(f"{field}: expected a tensor map {{dtype, shape, data}} or a nested list, got {type(tensor).__name__}")
     missing = [k for k in ("dtype", "shape", "shm" if "shm" in tensor else "data") if k not in tensor]
@@ -154,11 +270,29 @@ def decode_inputs(inputs: object, max_bytes: int, shm: Lease | None = None) -> d
     return {str(name): decode_tensor(f"inputs.{name}", tensor, max_bytes, shm) for name, tensor in inputs.items()}
 
 
-def encode_tensor(array: np.ndarray, fmt: str) -> dict[str, Any]:
-    """numpy -> wire tensor: bytes in msgpack, base64 text in JSON."""
+def output_format(parameters: object, arrays: dict[str, np.ndarray]) -> tuple[object, str]:
+    """Take the v1 `output_format` parameter out of `parameters` -> (the rest, BASE64 or LIST).
+
+    Without it a JSON answer mirrors its request: nested lists when every input came as one (only a
+    nested list decodes to float64), base64 tensors otherwise. Msgpack answers always carry bin tensors.
+    """
+    if not isinstance(parameters, dict) or "output_format" not in parameters:
+        return parameters, LIST if all(a.dtype == LIST_DTYPE for a in arrays.values()) else BASE64
+    rest = {k: v for k, v in parameters.items() if k != "output_format"}
+    chosen = parameters["output_format"]
+    if not isinstance(chosen, str) or chosen not in OUTPUT_FORMATS:
+        raise bad_request(f"parameters.output_format: expected one of {', '.join(OUTPUT_FORMATS)}, got {chosen!r}")
+    return rest, chosen
+
+
+def encode_tensor(array: np.ndarray, fmt: str, output: str = BASE64) -> dict[str, Any] | list:
+    """numpy -> wire tensor: bytes in msgpack, base64 text in JSON, or a nested list in JSON if `output` is LIST."""
+    if fmt == JSON and output == LIST:
+        return array.tolist()
     arr = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
     data = memoryview(arr.reshape(-1)).cast("B")  # no copy: msgpack and base64 read the array's own bytes
-    return {"dtype": arr.dtype.name, "shape": list(arr.shape), "data": data if fmt == MSGPACK else base64.b64encode(data).decode()}
+    text = None if fmt == MSGPACK else binascii.b2a_base64(data, newline=False).decode("ascii")
+    return {"dtype": arr.dtype.name, "shape": list(arr.shape), "data": data if text is None else text}
 
 
 def decode_outputs(outputs: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -1,8 +1,12 @@
 """One exported graph in an ONNX Runtime session: its signature, metadata, provider and `run`."""
 from __future__ import annotations
 
+import contextlib
+import functools
+import io
 import json
 import logging
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -10,17 +14,15 @@ from typing import Any, Sequence
 import numpy as np
 import onnxruntime as ort
 
+from service.ort_names import CPU, CUDA, DEFAULT_PROVIDERS, OPT_LEVEL_NAMES, TENSORRT  # noqa: F401 (re-exported)
+
 log = logging.getLogger("plans.engine")
 
 ORT_DTYPES = {"tensor(float)": "float32", "tensor(float16)": "float16", "tensor(uint8)": "uint8", "tensor(int64)": "int64"}
-OPT_LEVELS = {
-    "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
-    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
-    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-}
-TENSORRT, CUDA, CPU = "TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"
-DEFAULT_PROVIDERS = (TENSORRT, CUDA, CPU)
+OPT_LEVELS = dict(zip(OPT_LEVEL_NAMES, (
+    ort.GraphOptimizationLevel.ORT_DISABLE_ALL, ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED, ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+)))
 CONV_ALGO_SEARCH = ("EXHAUSTIVE", "HEURISTIC", "DEFAULT")
 WARMUP_DIMS = {"batch": 1, "history_len": 8}  # symbolic dims -> sizes for the warm-up run (+ config sizes)
 
@@ -70,14 +72,54 @@ def _spec(arg) -> TensorSpec:
     return TensorSpec(arg.name, ORT_DTYPES[arg.type], shape, names)
 
 
+# An ONNX graph y = Identity(x), x float[1], opset 13, IR 8: serialized by onnx.helper once (service/ does not
+# build graphs); tests/service/test_providers.py rebuilds it to check these bytes.
+PROBE_GRAPH = (b'\x08\x08:;\n\x10\n\x01x\x12\x01y"\x08Identity\x12\x05probeZ\x0f\n\x01x\x12\n\n\x08\x08\x01\x12\x04'
+               b'\n\x02\x08\x01b\x0f\n\x01y\x12\n\n\x08\x08\x01\x12\x04\n\x02\x08\x01B\x04\n\x00\x10\r')
+ORT_WARNING, ORT_FATAL = 2, 4  # ONNX Runtime log severities: its default, and the quietest
+_probe_lock = threading.Lock()
+_warned: set[str] = set()
+
+
+@functools.cache
+def creatable(provider: str) -> bool:
+    """Whether a session on `provider` can be created here, probed once per process without log noise.
+
+    `ort.get_available_providers()` lists what the build contains (CUDA and TensorRT for onnxruntime-gpu even
+    on a machine without a GPU); only creating a session tells whether the libraries and a device are there.
+    """
+    if provider == CPU or provider not in ort.get_available_providers():
+        return provider == CPU
+    opts = ort.SessionOptions()
+    opts.log_severity_level = ORT_FATAL
+    with _probe_lock, contextlib.redirect_stdout(io.StringIO()):  # ORT prints "EP Error ... Falling back" on stdout
+        ort.set_default_logger_severity(ORT_FATAL)  # library-load failures log through the default logger
+        try:
+            session = ort.InferenceSession(PROBE_GRAPH, sess_options=opts, providers=[provider])
+            return provider in session.get_providers()
+        except Exception:  # a provider that fails outright rather than falling back
+            return False
+        finally:
+            ort.set_default_logger_severity(ORT_WARNING)
+
+
+def usable_providers() -> list[str]:
+    """The default provider list: those of DEFAULT_PROVIDERS that this machine can run."""
+    return [p for p in DEFAULT_PROVIDERS if creatable(p)]
+
+
 def select_providers(requested: Sequence[str]) -> list[str]:
-    """The requested providers, in order, that this onnxruntime build offers (CPU always last resort)."""
-    available = set(ort.get_available_providers())
-    chosen = [p for p in requested if p in available]
-    missing = [p for p in requested if p not in available]
-    if missing:
-        log.info("providers not offered by this onnxruntime build, skipped: %s", ", ".join(missing))
-    return chosen or [CPU]
+    """The requested providers, in order, that this machine can run (else CPU), so that ONNX Runtime never tries
+    one that fails and logs it; one warning line per process for the providers asked for and skipped."""
+    chosen = [p for p in requested if creatable(p)] or [CPU]
+    skipped = [p for p in requested if p not in chosen and p not in _warned]
+    if skipped:
+        _warned.update(skipped)
+        log.warning("providers asked for but not usable on this machine (no GPU, or its libraries missing): %s; "
+                    "running on %s", ", ".join(skipped), chosen[0])
+    else:
+        log.debug("providers: %s", ", ".join(chosen))
+    return chosen
 
 
 def open_session(path: Path, opts: ort.SessionOptions, providers: list[str], options: ProviderOptions) -> ort.InferenceSession:
@@ -124,6 +166,7 @@ class Engine:
         path: str | Path,
         providers: Sequence[str] = (CPU,),
         threads: int = 0,
+        spin: bool = True,
         optimization: str = "all",
         warmup: bool = True,
         options: ProviderOptions = ProviderOptions(),
@@ -134,6 +177,9 @@ class Engine:
         opts.graph_optimization_level = OPT_LEVELS[optimization]
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        # ORT's intra-op pool spins between ops by default: under load that takes the cores the event loop needs
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+        self.spin = spin
         self.requested = select_providers(providers)
         self.session = open_session(self.path, opts, self.requested, options)
         self.active_providers = self.session.get_providers()
@@ -160,7 +206,7 @@ class Engine:
             "path": str(self.path), "preset": self.preset, "graph": self.graph, "variant": self.metadata.get("variant", ""),
             "provider": self.provider, "active_providers": list(self.active_providers),
             "requested_providers": list(self.requested), "fallback": self.fallback,
-            "cuda_graph": self.cuda_graph, "threads": self.threads, "optimization": self.optimization,
+            "cuda_graph": self.cuda_graph, "threads": self.threads, "spin": self.spin, "optimization": self.optimization,
             "options": asdict(self.options),
         }
 

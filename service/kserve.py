@@ -7,12 +7,13 @@ registered region, offset and byte size instead of carrying data (`service.shm`)
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
+from model.contract import V2_HEADER
 from service import codec
 from service.engine import TensorSpec
 from service.errors import bad_request, unprocessable
@@ -20,8 +21,9 @@ from service.shm import Lease, count
 
 V2_TO_NUMPY = {"FP32": "float32", "FP16": "float16", "UINT8": "uint8", "INT64": "int64"}
 NUMPY_TO_V2 = {v: k for k, v in V2_TO_NUMPY.items()}
-RESERVED = ("sequence_id", "sequence_start", "sequence_end", "priority", "timeout", "headers", "binary_data_output")
-HEADER_LENGTH = "Inference-Header-Content-Length"
+STANDARD = ("binary_data_output", "priority", "timeout")  # Triton's request parameters that are not the model's
+SEQUENCE = ("sequence_id", "sequence_start", "sequence_end")  # stateful models only: every request here stands alone
+HEADER_LENGTH = V2_HEADER  # the routes read and write the header under this name
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,7 @@ class InferRequest:
     outputs: dict[str, bool] | None  # name -> binary, None: all default outputs
     binary_default: bool
     placed: dict[str, ShmRange] = field(default_factory=dict)  # outputs to write into shared memory
+    timeout_s: float | None = None  # the request's own deadline (its `timeout` parameter), None: the server's
 
 
 @dataclass(frozen=True)
@@ -59,8 +62,8 @@ def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], mem
     else:
         split = int(header_length)
     try:
-        header = json.loads(body[:split])
-    except (ValueError, UnicodeDecodeError) as exc:
+        header = codec.load_json(body if split == len(body) else body[:split])  # a JSON-only body: no copy
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise bad_request(f"body: the inference header is not valid JSON ({exc})") from None
     if not isinstance(header, dict):
         raise bad_request("body: the inference header must be a JSON object")
@@ -81,11 +84,11 @@ def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: i
         raise bad_request(f"{field}.parameters: expected an object")
     in_shm = "shared_memory_region" in params
     dtype, shape, nbytes = codec.checked_nbytes(field, V2_TO_NUMPY[datatype], spec.get("shape"), 1 << 62 if in_shm else max_bytes)
-    if in_shm:  # a view on the region: no bytes in the body
+    if in_shm:  # read from the region: no bytes in the body
         where = ShmRange.parse(f"{field}.parameters", params)
         if where.byte_size != nbytes:
             raise bad_request(f"{field}.parameters.shared_memory_byte_size: {where.byte_size} bytes, but shape {list(shape)} {datatype} needs {nbytes}")
-        view = (shm or Lease(None)).view(f"{field}.parameters.shared_memory_region", where.region, where.offset, nbytes)
+        view = (shm or Lease(None)).read(f"{field}.parameters.shared_memory_region", where.region, where.offset, nbytes)
         return name, codec.array_from_buffer(field, dtype, shape, nbytes, view), offset
     if "binary_data_size" in params:
         size = params["binary_data_size"]
@@ -95,13 +98,11 @@ def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: i
     data = spec.get("data")
     if not isinstance(data, list):
         raise bad_request(f"{field}.data: expected a list of numbers or parameters.binary_data_size")
-    try:
-        flat = np.array(data, dtype=dtype).reshape(-1)
-    except (ValueError, TypeError, OverflowError):
-        raise unprocessable(f"{field}.data: not a list of {datatype} numbers") from None
-    if flat.size * dtype.itemsize != nbytes:
-        raise bad_request(f"{field}.data: {flat.size} values, but shape {list(shape)} needs {nbytes // dtype.itemsize}")
-    return name, flat.reshape(shape), offset
+    values, _ = codec.flat_numbers(f"{field}.data", data, integers=dtype.kind in "iu")  # as strict as v1's lists
+    if len(values) * dtype.itemsize != nbytes:
+        need = nbytes // dtype.itemsize
+        raise bad_request(f"{field}.data: {len(values)} values, but shape {list(shape)} needs {need}")
+    return name, codec.numbers_array(f"{field}.data", values, dtype).reshape(shape), offset
 
 
 def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lease | None = None) -> InferRequest:
@@ -121,10 +122,29 @@ def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lea
     parameters = header.get("parameters") or {}
     if not isinstance(parameters, dict):
         raise bad_request("parameters: expected an object")
-    binary_default = bool(parameters.get("binary_data_output", False))
-    model_params = {k: v for k, v in parameters.items() if k not in RESERVED and not k.startswith("triton_")}
+    binary_default, timeout_s = _standard_parameters(parameters)
+    model_params = {k: v for k, v in parameters.items() if k not in STANDARD}  # the model API refuses unknown ones
     outputs, placed = _outputs(header.get("outputs"), binary_default)
-    return InferRequest(header.get("id"), arrays, model_params, outputs, binary_default, placed)
+    for name, where in placed.items():  # output regions are checked and leased now, before any inference
+        (shm or Lease(None)).reserve(f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset,
+                                     where.byte_size)
+    return InferRequest(header.get("id"), arrays, model_params, outputs, binary_default, placed, timeout_s)
+
+
+def _standard_parameters(parameters: dict[str, Any]) -> tuple[bool, float | None]:
+    """Triton's request parameters: (binary_data_output, the timeout in seconds or None); sequences refused.
+
+    `timeout` is in microseconds, as Triton's (0: none); `priority` is accepted and ignored (one queue per model).
+    """
+    sequence = [k for k in SEQUENCE if k in parameters]
+    if sequence:
+        raise bad_request(f"parameters.{sequence[0]}: sequences are not supported; every request stands alone")
+    binary = parameters.get("binary_data_output", False)
+    if not isinstance(binary, bool):
+        raise bad_request(f"parameters.binary_data_output: expected true or false, got {binary!r}")
+    count("parameters.priority", parameters.get("priority", 0), 0)
+    timeout_us = count("parameters.timeout", parameters.get("timeout", 0), 0)
+    return binary, timeout_us / 1e6 if timeout_us else None
 
 
 def _outputs(outputs: object, binary_default: bool) -> tuple[dict[str, bool] | None, dict[str, ShmRange]]:
@@ -145,8 +165,7 @@ def _place(name: str, arr: np.ndarray, where: ShmRange, shm: Lease | None) -> di
     field = f"outputs.{name}.parameters"
     if arr.nbytes > where.byte_size:
         raise bad_request(f"{field}.shared_memory_byte_size: {where.byte_size} bytes, but the output {list(arr.shape)} {NUMPY_TO_V2[arr.dtype.name]} needs {arr.nbytes}")
-    view = (shm or Lease(None)).view(f"{field}.shared_memory_region", where.region, where.offset, arr.nbytes, write=True)
-    np.frombuffer(view, dtype=arr.dtype).reshape(arr.shape)[...] = arr
+    (shm or Lease(None)).write(f"{field}.shared_memory_region", where.region, where.offset, arr)
     placed = {"shared_memory_region": where.region, "shared_memory_byte_size": arr.nbytes}
     return placed | ({"shared_memory_offset": where.offset} if where.offset else {})
 
@@ -165,12 +184,12 @@ def build_infer_response(model: str, request: InferRequest, arrays: dict[str, np
             out["parameters"] = {"binary_data_size": arr.nbytes}
             tails.append(memoryview(arr.reshape(-1)).cast("B"))  # no copy until the one join below
         else:
-            out["data"] = arr.reshape(-1).tolist()
+            out["data"] = arr.reshape(-1)  # orjson writes the array itself: no Python list of floats
         header_outputs.append(out)
     reply: dict[str, Any] = {"model_name": model, "model_version": "1", "outputs": header_outputs, "parameters": timing}
     if request.id is not None:
         reply["id"] = request.id
-    head = json.dumps(reply, separators=(",", ":")).encode()
+    head = orjson.dumps(reply, option=orjson.OPT_SERIALIZE_NUMPY)
     return (b"".join([head, *tails]), len(head)) if tails else (head, None)
 
 

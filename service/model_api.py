@@ -1,8 +1,8 @@
-"""The seam between the HTTP layer and the graphs of one preset: setup, decode, batch, predict, unbatch, encode.
+"""The request-decoder half of the model seam, and the setup that loads a preset's graphs.
 
-No FastAPI here. `decode` turns wire arrays and parameters into a validated `Job`; `batch`/`predict`/`unbatch`
-run a list of compatible jobs as one engine call (in the batcher's worker thread); `encode` picks each job's
-outputs. Which graph serves which cost source is the only per-preset knowledge.
+No FastAPI here. `ModelAPI.setup` loads and warms the graphs; `parse_parameters` and `decode` turn wire arrays and
+parameters into a validated `Job`; `service.executor.Executor` (built by setup) runs lists of jobs as one engine
+call on the batcher's inference thread. Which graph serves which cost source is the only per-preset knowledge.
 """
 from __future__ import annotations
 
@@ -12,48 +12,77 @@ from typing import Any
 
 import numpy as np
 
-from export.manifest import MANIFEST, verify
+from model.contract import (
+    DEFAULT_COST_SOURCE, DEFAULT_LAMBDA, DEFAULT_OUTPUT_DTYPE, DIM_LABELS, DYNAMIC_AXES, HIDDEN_BY_DEFAULT,
+    OPTIONAL_INPUTS, OUTPUT_DTYPES, PARAMETERS, SOURCE_GRAPHS, STYLE_GRAPH, default_lambda_from_meta,
+    dim_ranges_from_meta,
+)
+from model.manifest import MANIFEST, verify
 from service.convert import all_finite, cast
-from service.engine import Engine, TensorSpec
+from service.engine import Engine, TensorSpec, usable_providers
 from service.errors import bad_request, unprocessable
+from service.executor import Executor
 from service.settings import Settings
 
 log = logging.getLogger("plans.model")
 
-SOURCE_GRAPHS = {  # cost_source -> graph file, per preset
-    "wote": {"learned": "learned", "rule": "rule", "residual": "residual"},
-    "resworld": {"learned": "coupler"},
-}
-STYLE_GRAPH = "style"
-OPTIONAL = ("style", "scores")  # style: from history; scores: zeros
-PARAMETERS = ("lambda", "cost_source", "outputs", "output_dtype")
-OUTPUT_DTYPES = ("float32", "float16")
-HIDDEN_BY_DEFAULT = ("cost_logits",)
-MAX_SEMANTIC = 4096  # the export's largest semantic raster side
 F32_MAX = float(np.finfo(np.float32).max)  # lambda travels to the graph as float32
-METRIC_OUTPUT = "cost_map"  # always computed: the per-channel mean cost metric reads it
+Limits = dict[str, dict[int, tuple[int, int, str]]]  # input -> axis -> (low, high, what)
 
 
 @dataclass(frozen=True)
 class Params:
     """The request parameters, validated."""
 
-    cost_source: str = "learned"
-    lam: float = 1.0
+    cost_source: str = DEFAULT_COST_SOURCE
+    lam: float = DEFAULT_LAMBDA
     outputs: tuple[str, ...] = ()
-    output_dtype: str = "float32"
+    output_dtype: str = DEFAULT_OUTPUT_DTYPE
+    timeout_s: float | None = None  # the request's own deadline (V2 `timeout`), capped by request_timeout_s
+
+
+class Hold:
+    """A request's shared-memory lease, released once neither the request nor a running batch still needs it."""
+
+    def __init__(self, lease: Any) -> None:
+        self.lease, self.holders = lease, 1  # the request itself
+
+    def acquire(self) -> None:
+        self.holders += 1
+
+    def release(self) -> None:
+        self.holders -= 1
+        if self.holders == 0:
+            self.lease.__exit__(None, None, None)
 
 
 @dataclass(eq=False)
 class Job:
-    """One decoded request: graph feeds (style may wait for history), batch size, what to return."""
+    """One decoded request: graph feeds (style may wait for history), its rows, what to return."""
 
     graph: str
     feeds: dict[str, np.ndarray]
     history: np.ndarray | None
-    batch_size: int
+    samples: int  # the request's rows (B); an engine call may stack several jobs' rows
     params: Params
     key: tuple = field(default=())  # requests with equal keys can share an engine call
+    hold: Hold | None = None  # the request's lease on the shared memory its feeds may view
+
+
+def dim_limits(engines: dict[str, Engine], settings: Settings) -> Limits:
+    """The dynamic ranges each loaded graph was exported with (its metadata, else the contract's defaults),
+    tightened by settings; where graphs share an input, the tightest of theirs."""
+    caps = {"anchors": settings.max_anchors, "history_len": settings.max_history}
+    limits: Limits = {}
+    for engine in engines.values():
+        ranges = dim_ranges_from_meta(engine.metadata)
+        for name in engine.inputs.keys() & DYNAMIC_AXES.keys():
+            for axis, dim in DYNAMIC_AXES[name].items():
+                low, high = ranges[dim]
+                high = min(high, caps.get(dim) or high)
+                seen_low, seen_high, _ = limits.get(name, {}).get(axis, (low, high, ""))
+                limits.setdefault(name, {})[axis] = (max(low, seen_low), min(high, seen_high), DIM_LABELS[dim])
+    return limits
 
 
 class ModelAPI:
@@ -64,25 +93,37 @@ class ModelAPI:
         self.settings = settings
         self.sources = SOURCE_GRAPHS[name]
         self.engines: dict[str, Engine] = {}
-        anchors, history = (1, settings.max_anchors, "anchors"), (2, settings.max_history, "history length")
-        self.dim_limits = {  # input -> axis -> (low, high, what): the export's dynamic ranges, tightened by settings
-            "anchors": {1: anchors}, "scores": {1: anchors}, "history": {1: history},
-            "semantic": {1: (2, MAX_SEMANTIC, "semantic rows"), 2: (2, MAX_SEMANTIC, "semantic columns")},
-        }
+        self.executor = Executor(name, self.engines)
+        self.dim_limits: Limits = {}  # set by setup, from the graphs it loads
+        self.default_lambda: dict[str, float] = {}  # per cost source, from the graphs' calibration metadata
 
     # -- setup ---------------------------------------------------------------------------------------
-    def setup(self) -> None:
-        """Check the files against the export's manifest (when there is one), then load and warm every graph."""
+    def check_files(self, quiet: bool = False) -> None:
+        """Every graph file present and, when the export wrote a manifest, equal to it; else an error naming it."""
         s = self.settings
         if (s.model_dir / self.name / MANIFEST).is_file():
             verify(s.model_dir / self.name)  # IntegrityError names a missing, truncated or altered file
-        else:
-            log.warning("%s: no %s in %s: graph files not checked against their sha256", self.name, MANIFEST, s.model_dir / self.name)
+        elif not quiet:
+            log.warning("%s: no %s in %s: graph files not checked against their sha256", self.name, MANIFEST,
+                        s.model_dir / self.name)
         for graph in (STYLE_GRAPH, *self.sources.values()):
             path = s.graph_path(self.name, graph)
             if not path.is_file():
-                raise FileNotFoundError(f"{path} is missing: export the {self.name} preset to {s.model_dir} (make run does)")
-            self.engines[graph] = Engine(path, providers=s.providers, threads=s.threads, optimization=s.optimization, warmup=s.warmup)
+                raise FileNotFoundError(f"{path} is missing: export the {self.name} preset to {s.model_dir} "
+                                        "(make run does)")
+
+    def setup(self) -> None:
+        """Check the files against the export's manifest (when there is one), then load and warm every graph."""
+        s = self.settings
+        self.check_files()
+        for graph in (STYLE_GRAPH, *self.sources.values()):
+            path = s.graph_path(self.name, graph)
+            self.engines[graph] = Engine(path, providers=s.providers or usable_providers(), threads=s.threads,
+                                         spin=s.spin, optimization=s.optimization, warmup=s.warmup)
+        self.dim_limits = dim_limits(self.engines, s)
+        if s.validated_lambda:  # opt-in: the contract's default stays 1.0
+            self.default_lambda = {src: default_lambda_from_meta(self.engines[g].metadata, src)
+                                   for src, g in self.sources.items()}
         log.info("%s: graphs %s on %s", self.name, ", ".join(self.engines), self.provider)
 
     @property
@@ -110,14 +151,15 @@ class ModelAPI:
         unknown = sorted(map(str, set(parameters) - set(PARAMETERS)))  # msgpack keys may be bytes too
         if unknown:
             raise bad_request(f"parameters.{unknown[0]}: unknown parameter; expected some of {', '.join(PARAMETERS)}")
-        source = parameters.get("cost_source", "learned")
+        source = parameters.get("cost_source", DEFAULT_COST_SOURCE)
         if not isinstance(source, str) or source not in self.sources:
             raise bad_request(f"parameters.cost_source: {self.name} serves {', '.join(self.sources)}, got {source!r}")
         engine = self.engines[self.sources[source]]
-        lam = parameters.get("lambda", 1.0)
+        lam = parameters.get("lambda", self.default_lambda.get(source, DEFAULT_LAMBDA))
         if "lambda" in parameters and "lam" not in engine.inputs:
             raise bad_request(f"parameters.lambda: {self.name} has no reward fusion to weight")
-        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not abs(lam) <= F32_MAX:  # exact for big ints, False for NaN
+        # exact for big ints, False for NaN
+        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not abs(lam) <= F32_MAX:
             raise bad_request(f"parameters.lambda: expected a finite number, got {lam!r}")
         outputs = parameters.get("outputs")
         if outputs is None:
@@ -126,8 +168,9 @@ class ModelAPI:
             raise bad_request(f"parameters.outputs: expected a non-empty list of output names, got {outputs!r}")
         unknown = [o for o in outputs if o not in engine.outputs]
         if unknown:
-            raise bad_request(f"parameters.outputs: {unknown[0]!r} is not an output of {self.name}; expected some of {', '.join(engine.outputs)}")
-        dtype = parameters.get("output_dtype", "float32")
+            raise bad_request(f"parameters.outputs: {unknown[0]!r} is not an output of {self.name}; "
+                              f"expected some of {', '.join(engine.outputs)}")
+        dtype = parameters.get("output_dtype", DEFAULT_OUTPUT_DTYPE)
         if dtype not in OUTPUT_DTYPES:
             raise bad_request(f"parameters.output_dtype: expected one of {', '.join(OUTPUT_DTYPES)}, got {dtype!r}")
         return Params(source, float(lam), tuple(dict.fromkeys(outputs)), dtype)
@@ -142,9 +185,10 @@ class ModelAPI:
             raise bad_request(f"inputs.{unknown[0]}: unknown input; {self.name} takes {', '.join(known)}")
         if "style" in specs and "style" not in arrays and "history" not in arrays:
             raise bad_request("inputs.style: missing; send style or history (the style graph computes it)")
-        missing = [n for n in specs if n not in arrays and n not in OPTIONAL and n != "lam"]
+        missing = [n for n in specs if n not in arrays and n not in OPTIONAL_INPUTS and n != "lam"]
         if missing:
-            raise bad_request(f"inputs.{missing[0]}: missing; {self.name} with cost_source={params.cost_source} needs {', '.join(n for n in specs if n != 'lam')}")
+            raise bad_request(f"inputs.{missing[0]}: missing; {self.name} with cost_source={params.cost_source} "
+                              f"needs {self._needs(specs)}")
         feeds = {n: self._checked(n, arrays[n], specs[n]) for n in specs if n in arrays}
         history = None
         if "style" in specs and "style" not in feeds:
@@ -157,12 +201,20 @@ class ModelAPI:
         key = (graph, *sorted((n, a.shape[1:]) for n, a in feeds.items() if n != "style"))  # style may come later
         return Job(graph, feeds, history, batch, params, key)
 
+    @staticmethod
+    def _needs(specs: dict[str, TensorSpec]) -> str:
+        """The inputs of a graph in words: the required ones, then the optional ones and what replaces them."""
+        words = {"style": "style (or history)", "scores": "scores (optional: zeros)"}
+        return ", ".join(words.get(n, n) for n in specs if n != "lam")
+
     def _checked(self, name: str, arr: np.ndarray, spec: TensorSpec) -> np.ndarray:
-        """Cast and check one input against its graph spec: dtype, rank, fixed dims, finiteness, limits."""
+        """Check one input against its graph spec, then cast it: rank, fixed dims, limits, dtype, finiteness.
+
+        The shape goes first: a cast (float16 or float64 to float32) costs a pass over the data, spent only on
+        an input that fits."""
         field_ = f"inputs.{name}"
-        arr = self._cast(field_, arr, spec)
         if name == "anchors" and arr.ndim == 4 and arr.shape[-1] == 3:
-            arr = np.ascontiguousarray(arr[..., :2])  # (B, A, T, 3) -> (B, A, T, 2): heading is not sampled
+            arr = arr[..., :2]  # (B, A, T, 3) -> (B, A, T, 2): heading is not sampled (a view; copied below)
         if arr.ndim != len(spec.shape) or any(d is not None and d != n for d, n in zip(spec.shape, arr.shape)):
             want = ["B" if i == 0 else ("*" if d is None else d) for i, d in enumerate(spec.shape)]
             raise unprocessable(f"{field_}: shape {list(arr.shape)}, {self.name} expects {want}".replace("'", ""))
@@ -173,6 +225,7 @@ class ModelAPI:
         for axis, (low, high, what) in self.dim_limits.get(name, {}).items():
             if not low <= arr.shape[axis] <= high:
                 raise unprocessable(f"{field_}: {what} {arr.shape[axis]} (axis {axis}), expected {low} to {high}")
+        arr = np.ascontiguousarray(self._cast(field_, arr, spec))
         if arr.dtype.kind == "f" and not all_finite(arr):
             raise unprocessable(f"{field_}: contains NaN or Inf")
         return arr
@@ -190,9 +243,11 @@ class ModelAPI:
         if arr.dtype == np.float64 and want.kind == "u":
             info = np.iinfo(want)
             if arr.size and (np.any(arr != np.round(arr)) or arr.min() < info.min or arr.max() > info.max):
-                raise unprocessable(f"{field_}: nested list must hold integers in [{info.min}, {info.max}] for {want.name}")
+                raise unprocessable(f"{field_}: nested list must hold integers in [{info.min}, {info.max}] "
+                                    f"for {want.name}")
             return arr.astype(want)
-        raise unprocessable(f"{field_}.dtype: expected {spec.dtype}{' (or float16)' if spec.name == 'bev' else ''}, got {arr.dtype.name}")
+        also = " (or float16)" if spec.name == "bev" else ""
+        raise unprocessable(f"{field_}.dtype: expected {spec.dtype}{also}, got {arr.dtype.name}")
 
     @staticmethod
     def _batch_size(feeds: dict[str, np.ndarray], history: np.ndarray | None) -> int:
@@ -204,42 +259,6 @@ class ModelAPI:
             if b != batch:
                 raise unprocessable(f"inputs.{name}: batch {b} disagrees with {next(iter(sizes))}'s batch {batch}")
         if "scores" in feeds and feeds["scores"].shape[1] != feeds["anchors"].shape[1]:
-            raise unprocessable(f"inputs.scores: {feeds['scores'].shape[1]} anchors, but inputs.anchors has {feeds['anchors'].shape[1]}")
+            raise unprocessable(f"inputs.scores: {feeds['scores'].shape[1]} anchors, "
+                                f"but inputs.anchors has {feeds['anchors'].shape[1]}")
         return batch
-
-    # -- batch / predict / unbatch (worker thread) ---------------------------------------------------
-    def batch(self, jobs: list[Job]) -> dict[str, np.ndarray]:
-        """Complete each job's style from its history, then stack the feeds of compatible jobs along B."""
-        for job in jobs:
-            if job.history is not None:
-                job.feeds["style"] = self.engines[STYLE_GRAPH].run({"history": job.history}, ["style"])["style"]
-                job.history = None
-        if len(jobs) == 1:
-            return jobs[0].feeds
-        return {n: np.concatenate([j.feeds[n] for j in jobs]) for n in jobs[0].feeds}
-
-    def predict(self, graph: str, feeds: dict[str, np.ndarray], jobs: list[Job]) -> dict[str, np.ndarray]:
-        """One engine call with the union of the jobs' outputs (and the metric's cost map)."""
-        names = dict.fromkeys(o for j in jobs for o in j.params.outputs)
-        if METRIC_OUTPUT in self.engines[graph].outputs:
-            names[METRIC_OUTPUT] = None
-        return self.engines[graph].run(feeds, list(names))
-
-    def unbatch(self, outputs: dict[str, np.ndarray], jobs: list[Job]) -> list[dict[str, np.ndarray]]:
-        """Split the batch's outputs back, one dict per job, checking that every job gets its own rows."""
-        bounds = np.cumsum([0] + [j.batch_size for j in jobs])
-        answers = [{n: a[lo:hi] for n, a in outputs.items()} for lo, hi in zip(bounds[:-1], bounds[1:])]
-        if len(answers) != len(jobs) or any(a.shape[0] != bounds[-1] for a in outputs.values()):
-            raise RuntimeError(f"{self.name}: unbatch made {len(answers)} answers for {len(jobs)} jobs")
-        return answers
-
-    def run_jobs(self, jobs: list[Job]) -> list[dict[str, np.ndarray]]:
-        """batch -> predict -> unbatch for a list of jobs sharing one key."""
-        return self.unbatch(self.predict(jobs[0].graph, self.batch(jobs), jobs), jobs)
-
-    # -- encode --------------------------------------------------------------------------------------
-    @staticmethod
-    def encode(arrays: dict[str, np.ndarray], params: Params) -> dict[str, np.ndarray]:
-        """The job's requested outputs, float outputs in its output dtype."""
-        want = np.dtype(params.output_dtype)
-        return {n: cast(arrays[n], want) if arrays[n].dtype.kind == "f" else arrays[n] for n in params.outputs}

@@ -5,15 +5,16 @@ import asyncio
 import logging
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator
 
 import numpy as np
 
+from service.admission import DecodePool
 from service.batching import Answer, Batcher, BatchLimits
 from service.errors import ApiError, overloaded
 from service.metrics import Metrics
-from service.model_api import ModelAPI, Params
+from service.model_api import Hold, ModelAPI
 from service.settings import Settings
 from service.shm import Lease, Registry
 
@@ -42,7 +43,8 @@ class Outcome:
 
     def timing(self) -> dict[str, float]:
         """The response's `timing` map, in milliseconds."""
-        return {"queue_ms": round((self.queue_s or 0.0) * 1e3, 3), "compute_ms": round((self.compute_s or 0.0) * 1e3, 3), "total_ms": round(self.total_s * 1e3, 3)}
+        return {"queue_ms": round((self.queue_s or 0.0) * 1e3, 3),
+                "compute_ms": round((self.compute_s or 0.0) * 1e3, 3), "total_ms": round(self.total_s * 1e3, 3)}
 
     def server_timing(self) -> str:
         t = self.timing()
@@ -54,10 +56,11 @@ class Runtime:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.metrics = Metrics(settings.models, settings.stats_window_s)
+        self.metrics = Metrics(settings.models, settings.stats_window_s, settings.run_dir)
         self.models: dict[str, Served] = {}
         self.ready = False
-        self.shm = Registry() if settings.shared_memory else None  # system shared-memory regions, by name
+        self.shm = Registry.from_settings(settings) if settings.shared_memory else None  # regions, by name
+        self.decoder = DecodePool(settings.decode_offload_bytes, settings.decode_threads)  # large bodies: off the loop
 
     async def start(self) -> None:
         """Load and warm the engines (in a thread: the loop keeps answering health checks), then go ready."""
@@ -65,13 +68,14 @@ class Runtime:
         for name in self.settings.models:
             api = ModelAPI(name, self.settings)
             await asyncio.to_thread(api.setup)
-            batcher = Batcher(api, limits, self.metrics.batch_observer(name))
+            batcher = Batcher(api.executor, limits, self.metrics.batch_observer(name))
             batcher.start()
             self.models[name] = Served(api, batcher)
         self.ready = True
         s = self.settings
-        log.info("ready: models %s, provider %s, threads %s, max_batch_size %d, max_queue_delay_ms %g",
-                 ", ".join(self.models), self.provider, s.threads or "auto", s.max_batch_size, s.max_queue_delay_ms)
+        log.info("ready: models %s, provider %s, threads %s, spinning %s, max_batch_size %d, max_queue_delay_ms %g",
+                 ", ".join(self.models), self.provider, s.threads or "auto", s.spin, s.max_batch_size,
+                 s.max_queue_delay_ms)
 
     async def stop(self) -> None:
         self.ready = False
@@ -88,6 +92,11 @@ class Runtime:
     def provider(self) -> str:
         return ", ".join(sorted({m.api.provider for m in self.models.values()}))
 
+    def queue_full(self, model: str) -> bool:
+        """Whether `model`'s queue is at its limit now (read before a body is: admission refuses early)."""
+        served = self.models.get(model)
+        return served is not None and served.batcher.queued >= self.settings.queue_limit
+
     def served(self, model: str) -> Served:
         """The served model named in the path: 404 if unknown, 503 while loading."""
         if model not in self.settings.models:
@@ -96,15 +105,22 @@ class Runtime:
             raise overloaded(f"model: {model} is still loading")
         return self.models[model]
 
-    async def infer(self, served: Served, arrays: dict[str, np.ndarray], parameters: object, outcome: Outcome, outputs: tuple[str, ...] | None = None) -> tuple[Params, Answer]:
-        """Decode, queue, answer: the part of a request that v1, v2 and render share."""
+    async def infer(self, served: Served, arrays: dict[str, np.ndarray], parameters: object, outcome: Outcome,
+                    hold: Hold | None = None, outputs: tuple[str, ...] | None = None,
+                    timeout_s: float | None = None) -> Answer:
+        """Decode, queue, answer: the one pipeline step every inference route shares. The answer carries the
+        request's parameters; `hold` (the request's shared-memory lease) lasts while a batch still reads the job;
+        `timeout_s` is the request's own deadline."""
         params = served.api.parse_parameters(parameters)
         if outputs is not None:
-            params = Params(params.cost_source, params.lam, outputs, params.output_dtype)
+            params = replace(params, outputs=outputs)
+        if timeout_s is not None:
+            params = replace(params, timeout_s=timeout_s)
         job = served.api.decode(arrays, params)
+        job.hold = hold
         answer = await served.batcher.submit(job)
         outcome.queue_s, outcome.compute_s = answer.queue_s, answer.compute_s
-        return params, answer
+        return answer
 
     @contextmanager
     def track(self, model: str) -> Iterator[Outcome]:

@@ -2,43 +2,69 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.engine import DEFAULT_PROVIDERS, OPT_LEVELS
-
-KNOWN_MODELS = ("wote", "resworld")  # the presets; the service cannot import model.config (torch)
+from model.contract import DIM_RANGES, PRESET_NAMES
+from service.ort_names import OPT_LEVEL_NAMES
 
 CommaList = Annotated[list[str], NoDecode]  # "a,b" or '["a","b"]' in the environment
+IntList = Annotated[list[int], NoDecode]
+SHM_PREFIX = re.compile(r"/[A-Za-z0-9_][A-Za-z0-9_.-]*")  # the start of a key: a slash, then a key's characters
 
 
 class Settings(BaseSettings):
     """Service settings; an invalid value stops startup with a message saying what to fix."""
 
-    model_config = SettingsConfigDict(env_prefix="PLANS_", extra="forbid")
+    model_config = SettingsConfigDict(env_prefix="PLANS_", extra="forbid", hide_input_in_errors=True)  # never echo a token
 
     model_dir: Path = Field(Path("models"), description="exported graphs: MODEL_DIR/<preset>/<graph>.onnx")
-    models: CommaList = Field(list(KNOWN_MODELS), description="presets to serve")
-    providers: CommaList = Field(list(DEFAULT_PROVIDERS), description="ONNX Runtime execution providers, in order")
+    models: CommaList = Field(list(PRESET_NAMES), description="presets to serve")
+    providers: CommaList = Field([], description="ONNX Runtime execution providers, in order (empty, the default: "
+                                 "those of TensorRT, CUDA, CPU that this machine can run, probed when the engines start)")
     threads: int = Field(0, ge=0, description="intra-op threads per session; 0 lets ONNX Runtime choose")
+    spin: bool = Field(False, description="let ONNX Runtime's intra-op threads spin while waiting for work "
+                       "(faster alone, slower under load on a few cores: docs/bench.md)")
     optimization: str = Field("all", description="ONNX Runtime graph optimization level")
     warmup: bool = Field(True, description="run each graph once before reporting ready")
-    max_batch_size: int = Field(32, ge=1, le=4096, description="samples per engine call (and per request)")
+    max_batch_size: int = Field(32, ge=1, le=DIM_RANGES["batch"][1],
+                                description="samples per engine call (and per request)")
     max_queue_delay_ms: float = Field(0.0, ge=0.0, le=1000.0, description="longest wait for a batch to fill; 0: take what queued while the engine was busy")
     queue_limit: int = Field(256, ge=1, description="requests waiting per model before 503")
     request_timeout_s: float = Field(10.0, gt=0.0, description="a request waiting longer gets 504")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="largest request body (413 above)")
-    max_anchors: int = Field(8192, ge=1, le=8192, description="largest A per request (the export allows 8192)")
-    max_history: int = Field(256, ge=2, le=256, description="largest history length L (the export allows 256)")
+    max_inflight_bytes: int | None = Field(None, ge=1024, description="request body bytes admitted at once (declared "
+                                           "Content-Length; chunked bodies as they arrive): 503 past it, nothing "
+                                           "read; unset: 4 x max_body_bytes")
+    max_connections: int = Field(512, ge=1, description="requests in flight at once, probes excepted: 503 past it")
+    body_timeout_s: float = Field(30.0, gt=0.0, le=3600.0, description="longest wait for a request's headers and "
+                                  "for each chunk of its body: 408 and the connection closed past it")
+    decode_offload_bytes: int = Field(1 << 20, ge=0, description="bodies this large decode in a worker thread")
+    decode_threads: int = Field(2, ge=1, le=64, description="large bodies decoded at once")
+    max_anchors: int | None = Field(None, ge=1, description="largest A per request; unset: the graphs' exported range")
+    max_history: int | None = Field(None, ge=2, description="largest history length L; unset: the graphs' exported range")
+    validated_lambda: bool = Field(False, description="a request that names no lambda gets its cost source's "
+                                   "lambda validated with the weights; off: the contract's 1.0")
     api_token: SecretStr | None = Field(None, description="bearer token required on inference routes when set")
     stats_window_s: float = Field(60.0, gt=0.0, description="sliding window of /v1/stats")
     shared_memory: bool = Field(False, description="serve the V2 system shared-memory extension (regions under /dev/shm) to colocated clients")
     drain_timeout_s: float = Field(15.0, gt=0.0, le=3600.0, description="after SIGTERM: longest wait for admitted requests before exit")
+    grpc_port: int = Field(8001, ge=0, le=65535, description="the Open Inference Protocol over gRPC (Triton's port); 0 turns it off")
+    grpc_host: str = Field("127.0.0.1", description="the gRPC listen address (plans-serve sets it to its --host)")
+    shm_key_prefix: str = Field("/plans_", description="only shared-memory keys that start so can be registered")
+    shm_allowed_uids: IntList = Field([], description="users besides the server's own whose objects can be "
+                                      "registered as shared-memory regions")
+    shm_token: SecretStr | None = Field(None, description="when set, the shared-memory routes also need it in the "
+                                        "Plans-Shm-Token header")
+    workers: int = Field(1, ge=1, description="worker processes serving the port (plans-serve --workers sets it)")
+    run_dir: Path | None = Field(None, description="the private directory the workers of one plans-serve share "
+                                 "(metrics, stats, shared-memory table); plans-serve sets it")
 
-    @field_validator("models", "providers", mode="before")
+    @field_validator("models", "providers", "shm_allowed_uids", mode="before")
     @classmethod
     def _split(cls, value: object) -> object:
         if isinstance(value, str):
@@ -51,9 +77,9 @@ class Settings(BaseSettings):
     @field_validator("models")
     @classmethod
     def _known_models(cls, value: list[str]) -> list[str]:
-        unknown = [m for m in value if m not in KNOWN_MODELS]
+        unknown = [m for m in value if m not in PRESET_NAMES]
         if unknown or not value:
-            raise ValueError(f"PLANS_MODELS must name some of {', '.join(KNOWN_MODELS)}; got {value}")
+            raise ValueError(f"PLANS_MODELS must name some of {', '.join(PRESET_NAMES)}; got {value}")
         if len(set(value)) != len(value):
             raise ValueError(f"PLANS_MODELS names a model twice: {value}")
         return value
@@ -61,22 +87,39 @@ class Settings(BaseSettings):
     @field_validator("providers")
     @classmethod
     def _some_provider(cls, value: list[str]) -> list[str]:
-        if not value or not all(p.endswith("ExecutionProvider") for p in value):
+        if not all(p.endswith("ExecutionProvider") for p in value):  # empty: the engines pick what runs here
             raise ValueError(f"PLANS_PROVIDERS must be ONNX Runtime provider names like CPUExecutionProvider; got {value}")
         return value
 
     @field_validator("optimization")
     @classmethod
     def _level(cls, value: str) -> str:
-        if value not in OPT_LEVELS:
-            raise ValueError(f"PLANS_OPTIMIZATION must be one of {', '.join(OPT_LEVELS)}; got {value!r}")
+        if value not in OPT_LEVEL_NAMES:
+            raise ValueError(f"PLANS_OPTIMIZATION must be one of {', '.join(OPT_LEVEL_NAMES)}; got {value!r}")
         return value
 
-    @field_validator("api_token")
+    @model_validator(mode="after")
+    def _budget_fits_a_body(self) -> Settings:
+        if self.max_inflight_bytes is None:
+            self.max_inflight_bytes = 4 * self.max_body_bytes
+        elif self.max_inflight_bytes < self.max_body_bytes:
+            raise ValueError(f"PLANS_MAX_INFLIGHT_BYTES ({self.max_inflight_bytes}) must be at least "
+                             f"PLANS_MAX_BODY_BYTES ({self.max_body_bytes}), or the largest body is never admitted")
+        return self
+
+    @field_validator("api_token", "shm_token")
     @classmethod
-    def _token_length(cls, value: SecretStr | None) -> SecretStr | None:
+    def _token_length(cls, value: SecretStr | None, info: ValidationInfo) -> SecretStr | None:
         if value is not None and len(value.get_secret_value()) < 16:
-            raise ValueError("PLANS_API_TOKEN must be at least 16 characters (or unset to disable auth)")
+            raise ValueError(f"PLANS_{info.field_name.upper()} must be at least 16 characters (or unset)")
+        return value
+
+    @field_validator("shm_key_prefix")
+    @classmethod
+    def _prefix(cls, value: str) -> str:
+        if not SHM_PREFIX.fullmatch(value):  # a bare "/" would let every object of the user in
+            raise ValueError(f"PLANS_SHM_KEY_PREFIX must be '/' and at least one of letters, digits, '_', '.', '-'; "
+                             f"got {value!r}")
         return value
 
     def graph_path(self, model: str, graph: str) -> Path:

@@ -1,34 +1,58 @@
 """System shared memory (Triton's V2 extension): regions a colocated client registers by POSIX key.
 
-A region is a byte range of one object under /dev/shm, mapped once at registration. A request reads its
-tensors as numpy views on the mapping (no copy) and may write outputs into it. Every offset and size is
-checked against the region before any byte is touched. A request holds a `Lease` on the regions it names
-until its response is built; unregistering a region meanwhile is refused (409), and even then the mapping
-lives on as long as any view of it does, so nothing in flight can lose its memory. No FastAPI here.
+What may be registered: only keys under `PLANS_SHM_KEY_PREFIX`, naming a regular object owned by the server's
+user (or one of `PLANS_SHM_ALLOWED_UIDS`); any other key, a missing object included, gets one 403 that says
+nothing about the object. How bytes move: through the region's file descriptor, never a mapping, so that an
+object its owner truncates gives a 400, not SIGBUS: `os.preadv` into the request's own buffer for an input
+(one copy), `os.pwritev` from the output array for an output. Direction: every region can feed inputs; outputs
+go only to a region the server opened read-write (the object's mode lets the server write it, and the register
+body did not say `"read_only": true`). Leases: a request holds every region it names, inputs and outputs, from
+its parsing until its outputs are placed; unregistering a held region is 409.
+
+Across worker processes: the table of regions is a JSON file in a private directory (plans-serve's run
+directory, else a temp directory of this process), rewritten atomically under an exclusive flock, with a
+generation counter beside it that every worker maps and reads per lookup. A worker opens a region lazily the
+first time a request names it, and drops it once the table no longer has it. A lease is a shared flock on the
+region's lock file, held by each worker that uses the region; unregister takes it exclusively, without waiting,
+or answers 409. No FastAPI here.
 """
 from __future__ import annotations
 
+import fcntl
+import json
 import mmap
 import os
 import re
+import secrets
+import shutil
 import stat
+import struct
+import tempfile
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
+
+import numpy as np
 
 from service.errors import ApiError, bad_request
 
 SHM_DIR = Path("/dev/shm")
-KEY = re.compile(r"/?[A-Za-z0-9_][A-Za-z0-9_.-]{0,254}")  # one file name under /dev/shm, optionally with shm_open's leading slash
+KEY = re.compile(r"/?[A-Za-z0-9_][A-Za-z0-9_.-]{0,254}")  # one file name under /dev/shm, after an optional '/'
 NAME = re.compile(r"[A-Za-z0-9_.:-]{1,128}")
 MAX_REGIONS = 256
 DISABLED = "shared memory is not enabled on this server (PLANS_SHARED_MEMORY=true turns it on)"
+OPEN_FLAGS = os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK  # no symlink; a FIFO cannot block the open
+GENERATION = struct.Struct("<Q")
+STATUS_FIELDS = ("name", "key", "offset", "byte_size")
 
 
 def key_path(key: object) -> Path:
     """The file a POSIX shared-memory key names; 400 for anything that is not one name directly under /dev/shm."""
     if not isinstance(key, str) or not KEY.fullmatch(key) or key.lstrip("/") in (".", ".."):
-        raise bad_request(f"key: {key!r} is not a POSIX shared-memory key (one name of letters, digits, '_', '.', '-', after an optional '/')")
+        raise bad_request(f"key: {key!r} is not a POSIX shared-memory key (one name of letters, digits, '_', '.', "
+                          "'-', after an optional '/')")
     return SHM_DIR / key.lstrip("/")
 
 
@@ -39,122 +63,331 @@ def count(field: str, value: object, low: int) -> int:
     return value
 
 
+@dataclass(frozen=True)
+class Policy:
+    """Which objects may be registered: the key prefix, and the users (besides the server's) whose objects may."""
+
+    prefix: str = "/plans_"
+    owners: frozenset[int] = frozenset()
+
+    def refusal(self, key: str) -> ApiError:
+        """The one answer for every object that may not be registered: whether it exists, or its size, untold."""
+        return ApiError(403, f"key: {key!r} may not be registered here (a key starts with {self.prefix!r} and names "
+                             "a shared-memory object of an allowed owner)")
+
+    def check_key(self, key: object) -> Path:
+        """The object's path: 400 for what is not a key, 403 outside the prefix, before any system call."""
+        path = key_path(key)
+        if not ("/" + str(key).lstrip("/")).startswith(self.prefix):
+            raise self.refusal(str(key))
+        return path
+
+    def open(self, key: object, offset: int, byte_size: int, read_only: bool) -> tuple[int, bool]:
+        """Open a registrable object -> (descriptor, writable); 403 for any key or object this policy refuses."""
+        path = self.check_key(key)
+        assert isinstance(key, str)
+        fd, writable = -1, not read_only
+        try:
+            try:
+                fd = os.open(path, (os.O_RDONLY if read_only else os.O_RDWR) | OPEN_FLAGS)
+            except PermissionError:
+                if read_only:
+                    raise
+                fd, writable = os.open(path, os.O_RDONLY | OPEN_FLAGS), False
+            info = os.fstat(fd)
+        except OSError:  # missing, a symlink, unreadable: the same answer as an object of another user
+            if fd >= 0:
+                os.close(fd)
+            raise self.refusal(key) from None
+        if not stat.S_ISREG(info.st_mode) or (info.st_uid != os.geteuid() and info.st_uid not in self.owners):
+            os.close(fd)
+            raise self.refusal(key)
+        if offset + byte_size > info.st_size:
+            os.close(fd)
+            raise bad_request(f"byte_size: offset {offset} + byte_size {byte_size} runs past the end of object {key!r}")
+        return fd, writable
+
+
 @dataclass(eq=False)
 class Region:
-    """A registered region: bytes [offset, offset + byte_size) of the object `key`, and its mapping."""
+    """A registered region as one worker holds it: bytes [offset, offset + byte_size) of the object `key`."""
 
     name: str
     key: str
     offset: int
     byte_size: int
-    mapping: mmap.mmap
     writable: bool
-    leases: int = 0
+    rid: str  # tells a re-registration under the same name from this one
+    fd: int
+    lock_fd: int  # this worker's descriptor of the region's lock file
+    leases: int = 0  # requests of this worker holding it
+    retired: bool = False  # no longer in the table: closed when its last lease goes
 
-    def status(self) -> dict[str, Any]:
-        return {"name": self.name, "key": self.key, "offset": self.offset, "byte_size": self.byte_size}
+    def entry(self) -> dict[str, Any]:
+        """Its row in the shared table."""
+        return {"name": self.name, "key": self.key, "offset": self.offset, "byte_size": self.byte_size,
+                "read_only": not self.writable, "id": self.rid}
 
-    def view(self, field: str, offset: int, size: int, write: bool = False) -> memoryview:
-        """Bytes [offset, offset + size) of the region, checked against it and against the object's current size."""
+    def check(self, field: str, offset: int, size: int, write: bool = False) -> int:
+        """The object position of bytes [offset, offset + size) of the region; 400 out of range, or read-only."""
         if offset + size > self.byte_size:
-            raise bad_request(f"{field}: offset {offset} + {size} bytes runs past region {self.name!r} of {self.byte_size} bytes")
+            raise bad_request(f"{field}: offset {offset} + {size} bytes runs past region {self.name!r} of "
+                              f"{self.byte_size} bytes")
         if write and not self.writable:
-            raise bad_request(f"{field}: region {self.name!r} is read-only to the server; outputs cannot be placed there")
-        if self.mapping.size() < self.offset + self.byte_size:  # the owner shrank the object: reading past its end would fault
-            raise bad_request(f"{field}: region {self.name!r} no longer fits its object {self.key!r} (truncated after registration)")
-        start = self.offset + offset
-        return memoryview(self.mapping)[start:start + size]
+            raise bad_request(f"{field}: region {self.name!r} is read-only (the server cannot write its object, or "
+                              "it was registered read_only); outputs cannot be placed there")
+        return self.offset + offset
 
+    def truncated(self, field: str) -> ApiError:
+        return bad_request(f"{field}: region {self.name!r} no longer fits its object {self.key!r} (truncated after "
+                           "registration)")
 
-def map_region(name: str, key: object, offset: object, byte_size: object) -> Region:
-    """Open and map a POSIX shared-memory object; 400 naming the field for every way it cannot be a region."""
-    path = key_path(key)
-    offset, byte_size = count("offset", offset, 0), count("byte_size", byte_size, 1)
-    writable, flags = True, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC
-    try:
-        try:
-            fd = os.open(path, flags)
-        except PermissionError:
-            writable, fd = False, os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
-    except FileNotFoundError:
-        raise bad_request(f"key: no shared-memory object {key!r} (create it before registering)") from None
-    except OSError as exc:  # ELOOP for a symlink, EACCES, ...
-        raise bad_request(f"key: cannot open shared-memory object {key!r} ({os.strerror(exc.errno)})") from None
-    try:
-        info = os.fstat(fd)
-        if not stat.S_ISREG(info.st_mode):
-            raise bad_request(f"key: {key!r} is not a shared-memory object")
-        if offset + byte_size > info.st_size:
-            raise bad_request(f"byte_size: offset {offset} + byte_size {byte_size} runs past the {info.st_size}-byte object {key!r}")
-        mapping = mmap.mmap(fd, info.st_size, access=mmap.ACCESS_WRITE if writable else mmap.ACCESS_READ)
-    finally:
-        os.close(fd)  # the mapping keeps its own descriptor
-    return Region(name, key, offset, byte_size, mapping, writable)
+    def read(self, field: str, offset: int, size: int) -> np.ndarray:
+        """A fresh uint8 buffer of bytes [offset, offset + size): a short read (a truncated object) is 400."""
+        pos, buf = self.check(field, offset, size), np.empty(size, np.uint8)
+        view, done = memoryview(buf), 0
+        while done < size:
+            got = os.preadv(self.fd, [view[done:]], pos + done)
+            if got == 0:
+                raise self.truncated(field)
+            done += got
+        return buf
+
+    def write(self, field: str, offset: int, array: np.ndarray) -> None:
+        """The array's bytes into the region at `offset`; 400 when the object no longer reaches that far."""
+        data = memoryview(np.ascontiguousarray(array)).cast("B")
+        pos = self.check(field, offset, len(data), write=True)
+        if os.fstat(self.fd).st_size < pos + len(data):  # a write past the end would grow the object back
+            raise self.truncated(field)
+        done = 0
+        while done < len(data):
+            done += os.pwritev(self.fd, [data[done:]], pos + done)
+
+    def acquire(self) -> None:
+        if self.leases == 0:
+            fcntl.flock(self.lock_fd, fcntl.LOCK_SH)  # waits only while an unregister is deciding
+        self.leases += 1
+
+    def release(self) -> None:
+        self.leases -= 1
+        if self.leases == 0:
+            fcntl.flock(self.lock_fd, fcntl.LOCK_UN)
+            if self.retired:
+                self.close()
+
+    def close(self) -> None:
+        os.close(self.fd)
+        os.close(self.lock_fd)
 
 
 class Registry:
-    """The registered regions of one server process, by name."""
+    """The regions of a server (every worker of it) by name, and those this worker has open."""
 
-    def __init__(self) -> None:
-        self.regions: dict[str, Region] = {}
+    def __init__(self, policy: Policy | None = None, directory: Path | None = None) -> None:
+        self.policy = policy or Policy()
+        self.own_dir = directory is None
+        self.dir = Path(tempfile.mkdtemp(prefix="plans-shm-")) if directory is None else directory
+        self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        self.table_path, self.lock_path = self.dir / "regions.json", self.dir / "regions.lock"
+        gen_fd = os.open(self.dir / "generation", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        try:
+            if os.fstat(gen_fd).st_size < GENERATION.size:  # never shrunk afterwards: the mapping cannot fault
+                os.ftruncate(gen_fd, GENERATION.size)
+            self.generation = mmap.mmap(gen_fd, GENERATION.size)
+        finally:
+            os.close(gen_fd)
+        self.regions: dict[str, Region] = {}  # open in this worker
+        self.entries: dict[str, dict[str, Any]] = {}  # the table as last read
+        self.seen = -1  # the generation `entries` was read at
+        self.mutex = threading.RLock()  # a request may be decoded off the event loop
 
+    @classmethod
+    def from_settings(cls, settings: Any) -> Registry:
+        policy = Policy(settings.shm_key_prefix, frozenset(settings.shm_allowed_uids))
+        return cls(policy, settings.run_dir / "shm" if settings.run_dir is not None else None)
+
+    # -- the table that the workers share ------------------------------------------------------------
+    @contextmanager
+    def _locked(self) -> Iterator[dict[str, dict[str, Any]]]:
+        """The table read fresh under the exclusive lock; written back, and the generation bumped, if changed."""
+        with open(self.lock_path, "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            entries = self._read()
+            before = json.dumps(entries, sort_keys=True)
+            yield entries
+            if json.dumps(entries, sort_keys=True) != before:
+                tmp = self.dir / f"regions.{secrets.token_hex(4)}.tmp"
+                tmp.write_text(json.dumps(entries))
+                os.replace(tmp, self.table_path)
+                GENERATION.pack_into(self.generation, 0, GENERATION.unpack_from(self.generation)[0] + 1)
+
+    def _read(self) -> dict[str, dict[str, Any]]:
+        try:
+            return json.loads(self.table_path.read_text())
+        except FileNotFoundError:
+            return {}
+
+    def _sync(self) -> None:
+        """Re-read the table when a request of any worker changed it; retire the regions it no longer has."""
+        generation = GENERATION.unpack_from(self.generation)[0]
+        if generation == self.seen:
+            return
+        self.entries, self.seen = self._read(), generation
+        for name, region in list(self.regions.items()):
+            if self.entries.get(name, {}).get("id") != region.rid:
+                del self.regions[name]
+                region.retired = True
+                if region.leases == 0:
+                    region.close()
+
+    def _lock_file(self, rid: str) -> Path:
+        return self.dir / f"region-{rid}.lock"
+
+    def _open(self, name: str, entry: dict[str, Any]) -> Region:
+        """A region another worker registered, opened here and checked as at its registration."""
+        fd, writable = self.policy.open(entry["key"], entry["offset"], entry["byte_size"], entry["read_only"])
+        try:
+            lock_fd = os.open(self._lock_file(entry["id"]), os.O_RDWR | os.O_CLOEXEC)
+        except OSError:  # unregistered meanwhile
+            os.close(fd)
+            raise
+        return Region(name, entry["key"], entry["offset"], entry["byte_size"], writable, entry["id"], fd, lock_fd)
+
+    # -- the routes' operations -----------------------------------------------------------------------
     def register(self, name: str, body: object) -> None:
-        """Map `body`'s {key, offset, byte_size} under `name`; 400 when the name is taken or the table is full."""
+        """Open `body`'s {key, offset, byte_size[, read_only]} as region `name`: 400 for a taken name or a full
+        table, 403 for a key or an object that may not be registered."""
         if not NAME.fullmatch(name):
             raise bad_request(f"name: {name!r} is not a region name (1 to 128 of letters, digits, '_', '.', ':', '-')")
         if not isinstance(body, dict) or "key" not in body or "byte_size" not in body:
             raise bad_request("body: expected {\"key\": KEY, \"offset\": N, \"byte_size\": N}")
-        if name in self.regions:
-            raise bad_request(f"name: region {name!r} is already registered; unregister it first")
-        if len(self.regions) >= MAX_REGIONS:
-            raise bad_request(f"name: {MAX_REGIONS} regions are registered already; unregister some first")
-        self.regions[name] = map_region(name, body["key"], body.get("offset", 0), body["byte_size"])
+        offset, size = count("offset", body.get("offset", 0), 0), count("byte_size", body["byte_size"], 1)
+        read_only = body.get("read_only", False)
+        if not isinstance(read_only, bool):
+            raise bad_request(f"read_only: expected true or false, got {read_only!r}")
+        self.policy.check_key(body["key"])  # a refused key touches no file, ours included
+        with self.mutex:
+            with self._locked() as entries:
+                if name in entries:
+                    raise bad_request(f"name: region {name!r} is already registered; unregister it first")
+                if len(entries) >= MAX_REGIONS:
+                    raise bad_request(f"name: {MAX_REGIONS} regions are registered already; unregister some first")
+                rid = secrets.token_hex(8)
+                fd, writable = self.policy.open(body["key"], offset, size, read_only)
+                lock_fd = os.open(self._lock_file(rid), os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
+                region = Region(name, body["key"], offset, size, writable, rid, fd, lock_fd)
+                entries[name] = region.entry()
+            self.regions[name] = region
 
     def unregister(self, name: str | None) -> None:
-        """Forget one region (or all); 409 while a request holds it. An unknown name is nothing to do."""
-        names = [name] if name is not None else list(self.regions)
-        busy = [n for n in names if n in self.regions and self.regions[n].leases]
-        if busy:
-            raise ApiError(409, f"name: region {busy[0]!r} is in use by {self.regions[busy[0]].leases} request(s); unregister it when they finish")
-        for n in names:
-            self.regions.pop(n, None)  # the mapping closes when the last view of it goes
+        """Forget one region (or all) in every worker; 409, and nothing forgotten, while a request holds one.
+        An unknown name is nothing to do (and opens no file)."""
+        with self.mutex:
+            self._sync()
+            if not self.entries or (name is not None and name not in self.entries):
+                return
+            with self._locked() as entries:
+                names = [n for n in ([name] if name is not None else list(entries)) if n in entries]
+                locks: list[int] = []
+                try:
+                    for n in names:
+                        locks.append(os.open(self._lock_file(entries[n]["id"]), os.O_RDWR | os.O_CLOEXEC))
+                        try:
+                            fcntl.flock(locks[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)  # fails while any request holds it
+                        except BlockingIOError:
+                            raise ApiError(409, f"name: region {n!r} is in use by a request; unregister it when it "
+                                                "finishes") from None
+                    for n in names:
+                        self._lock_file(entries.pop(n)["id"]).unlink()
+                finally:
+                    for fd in locks:
+                        os.close(fd)
+            self._sync()
 
     def status(self, name: str | None) -> list[dict[str, Any]]:
         """Triton's status list: every region, or the one named (404 when unknown)."""
-        if name is None:
-            return [r.status() for r in self.regions.values()]
-        if name not in self.regions:
+        with self.mutex:
+            self._sync()
+            entries = dict(self.entries)
+        if name is not None and name not in entries:
             raise ApiError(404, f"name: no region {name!r} is registered")
-        return [self.regions[name].status()]
+        return [{k: e[k] for k in STATUS_FIELDS} for n, e in entries.items() if name is None or n == name]
+
+    def lease(self, field: str, name: object) -> Region:
+        """The region `name`, leased for a request: 400 when it is not registered (or cannot be opened any more)."""
+        with self.mutex:
+            self._sync()
+            region = self.regions.get(name) if isinstance(name, str) else None
+            if region is None and isinstance(name, str) and name in self.entries:
+                try:
+                    region = self.regions[name] = self._open(name, self.entries[name])
+                except (ApiError, OSError):
+                    raise bad_request(f"{field}: region {name!r} is registered, but its object can no longer be "
+                                      "opened") from None
+            if region is None:
+                raise bad_request(f"{field}: no shared-memory region {name!r} is registered")
+            region.acquire()
+            self._sync()  # unregistered while we waited for the lock: let go
+            if region.retired:
+                region.release()
+                raise bad_request(f"{field}: no shared-memory region {name!r} is registered")
+            return region
+
+    def release(self, region: Region) -> None:
+        with self.mutex:
+            region.release()
 
     def close(self) -> None:
-        self.regions.clear()
+        with self.mutex:
+            for region in self.regions.values():
+                region.retired = True
+                if region.leases == 0:
+                    region.close()
+            self.regions.clear()
+            self.generation.close()
+        if self.own_dir:
+            shutil.rmtree(self.dir, ignore_errors=True)
 
 
 class Lease:
-    """The regions one request reads or writes, held from its decoding until its response is built."""
+    """The regions one request reads or writes, held from its parsing until its outputs are placed.
+
+    A region is kept as it was when the request first named it, so a name registered again meanwhile (possible
+    only once no request holds it) never redirects this request's bytes."""
 
     def __init__(self, registry: Registry | None) -> None:
         self.registry = registry
-        self.held: list[Region] = []
+        self.held: dict[str, Region] = {}
 
-    def view(self, field: str, region: object, offset: int, size: int, write: bool = False) -> memoryview:
-        """`size` bytes at `offset` (checked by the caller: an int >= 0) of the region named `region`: 400 when disabled, unknown or out of range."""
+    def _region(self, field: str, name: object) -> Region:
         if self.registry is None:
             raise bad_request(f"{field}: {DISABLED}")
-        found = self.registry.regions.get(region) if isinstance(region, str) else None
-        if found is None:
-            raise bad_request(f"{field}: no shared-memory region {region!r} is registered")
-        view = found.view(field, offset, size, write)
-        if found not in self.held:
-            found.leases += 1
-            self.held.append(found)
-        return view
+        if isinstance(name, str) and name in self.held:
+            return self.held[name]
+        region = self.registry.lease(field, name)
+        self.held[region.name] = region
+        return region
+
+    def read(self, field: str, region: object, offset: int, size: int) -> np.ndarray:
+        """`size` bytes at `offset` (an int >= 0, checked by the caller) of the region named `region`, copied."""
+        return self._region(field, region).read(field, offset, size)
+
+    def reserve(self, field: str, region: object, offset: int, size: int) -> None:
+        """Check and lease an output's range when its request is parsed, before any inference."""
+        self._region(field, region).check(field, offset, size, write=True)
+
+    def write(self, field: str, region: object, offset: int, array: np.ndarray) -> None:
+        """Place an output array at `offset` of the region named `region` (reserved when parsed)."""
+        self._region(field, region).write(field, offset, array)
+
+    def release(self) -> None:
+        """Let go of every region (idempotent): once the outputs are placed, or the request failed."""
+        for region in self.held.values():
+            self.registry.release(region)  # type: ignore[union-attr]  (nothing is held without a registry)
+        self.held.clear()
 
     def __enter__(self) -> Lease:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for region in self.held:
-            region.leases -= 1
-        self.held.clear()
+        self.release()

@@ -2,26 +2,28 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 
+from service.openapi import errors
 from service.deps import RuntimeDep
 
 router = APIRouter(tags=["ops"])
 
 
-@router.get("/metrics", response_class=Response)
+@router.get("/metrics", response_class=Response, responses=errors(503))
 async def metrics(runtime: RuntimeDep) -> Response:
-    """Prometheus text exposition of the `plans_` metrics."""
-    return Response(generate_latest(runtime.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    """Prometheus text exposition of the `plans_` metrics (of every worker, under `--workers N`)."""
+    return Response(runtime.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)
 
 
-@router.get("/v1/stats")
+@router.get("/v1/stats", responses=errors(503))
 async def stats(runtime: RuntimeDep) -> dict[str, dict[str, float | int | str]]:
-    """Per model over the sliding window: p50/p95/p99 ms, requests and inferences per second, mean batch size, provider."""
-    return {name: runtime.metrics.windows[name].summary(served.api.provider) for name, served in runtime.models.items()}
+    """Per model over the sliding window, merged across the workers: p50/p95/p99 ms, requests and inferences per
+    second, mean batch size, how many workers had events, provider."""
+    return {name: runtime.metrics.summary(name, served.api.provider) for name, served in runtime.models.items()}
 
 
-@router.get("/v1/models")
+@router.get("/v1/models", responses=errors(503))
 async def models(runtime: RuntimeDep) -> dict[str, object]:
     """The served models, their cost sources and whether the server is ready."""
     return {"ready": runtime.ready, "models": {n: {"cost_sources": list(s.api.sources), "provider": s.api.provider} for n, s in runtime.models.items()}}

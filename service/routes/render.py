@@ -1,29 +1,49 @@
 """`POST /v1/models/{model}/render`: the predict inputs in, a PNG of the cost map and trajectories out."""
+
 from __future__ import annotations
 
 import asyncio
 
+import numpy as np
 from fastapi import APIRouter, Request, Response
 
-from service.deps import V1_BODY, Authorized, RuntimeDep, read_v1_request
+from service.deps import V1_BODY, Authorized
+from service.fastpath import Call, Reply, respond
+from service.openapi import INFERENCE, errors
 from service.render import render_png
+from service.routes.v1 import v1_arrays
 
 router = APIRouter(tags=["render"], dependencies=Authorized)
 
 
-@router.post("/v1/models/{model}/render", response_class=Response, responses={200: {"content": {"image/png": {}}}}, openapi_extra=V1_BODY)
-async def render(model: str, request: Request, runtime: RuntimeDep) -> Response:
-    """Sample 0 of the request: four channel panels, anchors coloured by fused score (best in white) or the waypoints."""
-    with runtime.track(model) as outcome, runtime.lease() as lease:
-        served = runtime.served(model)
-        _, arrays, parameters = await read_v1_request(request, runtime, lease)
-        scored = "anchors" in served.api.input_specs()
-        wanted = ("cost_map", "fused_scores", "best_anchor") if scored else ("cost_map", "waypoints")
-        _, answer = await runtime.infer(served, arrays, parameters, outcome, outputs=wanted)
-        out = answer.arrays
-        if scored:
-            trajectories, scores, best = arrays["anchors"][0, ..., :2], out["fused_scores"][0], int(out["best_anchor"][0])
-        else:
-            trajectories, scores, best = out["waypoints"][:1], None, 0
-        png = await asyncio.to_thread(render_png, out["cost_map"][0], trajectories, scores, best, served.api.config)
-        return Response(png, media_type="image/png", headers={"Server-Timing": outcome.server_timing()})
+async def handle(call: Call) -> Reply:
+    """The lean render: sample 0 drawn off the event loop."""
+    _, arrays, parameters = await v1_arrays(call)
+    api = call.served.api
+    scored = "anchors" in api.input_specs()
+    wanted = ("cost_map", "fused_scores", "best_anchor") if scored else ("cost_map", "waypoints")
+    answer = await call.runtime.infer(call.served, arrays, parameters, call.outcome, call.hold, outputs=wanted)
+    out = answer.arrays
+    native = None
+    if scored:
+        trajectories, scores, best = arrays["anchors"][0, ..., :2], out["fused_scores"][0], int(out["best_anchor"][0])
+        given = arrays.get("scores")
+        if given is not None and np.ptp(given[0]) > 0:  # the host's own choice, when its scores choose one
+            native = int(np.argmax(given[0]))
+    else:
+        trajectories, scores, best = out["waypoints"][:1], None, 0
+    png = await asyncio.to_thread(render_png, out["cost_map"][0], trajectories, scores, best, api.config, native)
+    return Reply(png, "image/png", {})
+
+
+@router.post(
+    "/v1/models/{model}/render",
+    response_class=Response,
+    openapi_extra=V1_BODY,
+    responses={200: {"description": "a PNG: a panel per cost channel", "content": {"image/png": {}}}}
+    | errors(*INFERENCE),
+)
+async def render(model: str, request: Request) -> Response:
+    """Sample 0 of the request: four channel panels with metre axes and colour bars; anchors coloured by fused score,
+    the chosen one white and the native best (highest input score) cyan; or the predicted waypoints."""
+    return await respond(request, handle, model)

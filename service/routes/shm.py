@@ -1,19 +1,35 @@
 """The V2 system shared-memory routes (Triton's extension), so that tritonclient's register, unregister
-and status calls work unchanged. Behind the API token; 400 unless `PLANS_SHARED_MEMORY=true`."""
+and status calls work unchanged. Behind the API token, and behind `PLANS_SHM_TOKEN` (header `Plans-Shm-Token`)
+when set, as Triton's `--http-restricted-api`; 400 unless `PLANS_SHARED_MEMORY=true`."""
 from __future__ import annotations
 
+import hmac
 import json
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 
 from service.deps import Authorized, RuntimeDep, read_body
-from service.errors import bad_request
+from service.openapi import errors
+from service.errors import ApiError, bad_request
 from service.runtime import Runtime
 from service.shm import DISABLED, Registry
 
-router = APIRouter(tags=["v2 shared memory"], dependencies=Authorized)
 PREFIX = "/v2/systemsharedmemory"
 MAX_REGISTER_BYTES = 4096
+TOKEN_HEADER = "Plans-Shm-Token"
+
+
+async def require_shm_token(request: Request, runtime: RuntimeDep) -> None:
+    """401 unless the `Plans-Shm-Token` header matches `PLANS_SHM_TOKEN` (constant-time); no-op without one."""
+    token = runtime.settings.shm_token
+    if token is None:
+        return
+    given = request.headers.get(TOKEN_HEADER, "")
+    if not hmac.compare_digest(given.encode(), token.get_secret_value().encode()):
+        raise ApiError(401, f"{TOKEN_HEADER}: missing or wrong shared-memory token")
+
+
+router = APIRouter(tags=["v2 shared memory"], dependencies=[*Authorized, Depends(require_shm_token)])
 
 
 def registry(runtime: Runtime) -> Registry:
@@ -22,9 +38,10 @@ def registry(runtime: Runtime) -> Registry:
     return runtime.shm
 
 
-@router.post(PREFIX + "/region/{name}/register")
+@router.post(PREFIX + "/region/{name}/register", responses=errors(400, 401, 403, 413, 503))
 async def register(name: str, request: Request, runtime: RuntimeDep) -> Response:
-    """Map the POSIX shared-memory object of `{"key", "offset", "byte_size"}` as region `name`."""
+    """Open the POSIX shared-memory object of `{"key", "offset", "byte_size"[, "read_only"]}` as region `name`
+    (403 for a key outside PLANS_SHM_KEY_PREFIX or an object of another user)."""
     regions = registry(runtime)
     try:
         body = json.loads(await read_body(request, MAX_REGISTER_BYTES))
@@ -34,27 +51,27 @@ async def register(name: str, request: Request, runtime: RuntimeDep) -> Response
     return Response(status_code=200)
 
 
-@router.post(PREFIX + "/region/{name}/unregister")
+@router.post(PREFIX + "/region/{name}/unregister", responses=errors(400, 401, 409, 503))
 async def unregister(name: str, runtime: RuntimeDep) -> Response:
-    """Forget region `name` (409 while a request uses it)."""
+    """Forget region `name` in every worker (409 while a request uses it)."""
     registry(runtime).unregister(name)
     return Response(status_code=200)
 
 
-@router.post(PREFIX + "/unregister")
+@router.post(PREFIX + "/unregister", responses=errors(400, 401, 409, 503))
 async def unregister_all(runtime: RuntimeDep) -> Response:
     """Forget every region (409, and nothing forgotten, while a request uses one)."""
     registry(runtime).unregister(None)
     return Response(status_code=200)
 
 
-@router.get(PREFIX + "/status")
+@router.get(PREFIX + "/status", responses=errors(400, 401, 503))
 async def status(runtime: RuntimeDep) -> list[dict[str, object]]:
     """Every registered region: name, key, offset, byte_size."""
     return registry(runtime).status(None)
 
 
-@router.get(PREFIX + "/region/{name}/status")
+@router.get(PREFIX + "/region/{name}/status", responses=errors(400, 401, 404, 503))
 async def region_status(name: str, runtime: RuntimeDep) -> list[dict[str, object]]:
     """The one region `name` (404 when unknown)."""
     return registry(runtime).status(name)

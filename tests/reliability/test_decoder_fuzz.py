@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from service import codec, kserve
 from service.errors import ApiError
 from service.model_api import PARAMETERS, ModelAPI
-from tests.service.conftest import TINY, make_inputs, make_settings
+from tests.helpers.tiny import TINY, make_inputs, make_settings
 
 LIMIT = 1 << 20  # max_bytes of the decoders here: 1 MiB
 U64 = (-(2**63), 2**64 - 1)  # what msgpack can carry
@@ -59,7 +59,7 @@ def run_v1(api: ModelAPI, body: bytes, fmt: str) -> None:
     inputs, parameters = codec.request_parts(codec.load_body(body, fmt))
     arrays = codec.decode_inputs(inputs, LIMIT)
     job = api.decode(arrays, api.parse_parameters(parameters))
-    api.run_jobs([job])
+    api.executor.run([job])
 
 
 def run_v2(api: ModelAPI, body: bytes, header_length: str | None) -> None:
@@ -67,7 +67,7 @@ def run_v2(api: ModelAPI, body: bytes, header_length: str | None) -> None:
     parsed = kserve.parse_infer(body, header_length, LIMIT)
     parameters = dict(parsed.parameters) | ({"outputs": list(parsed.outputs)} if parsed.outputs is not None else {})
     job = api.decode(parsed.arrays, api.parse_parameters(parameters))
-    api.run_jobs([job])
+    api.executor.run([job])
 
 
 # -- strategies -------------------------------------------------------------------------------------

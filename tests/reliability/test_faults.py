@@ -1,9 +1,9 @@
-"""Faults: an engine failing one batch over HTTP, model files missing, truncated or altered at startup of a real
-`plans-serve`, and readiness only once every graph is loaded and warm.
+"""Faults: model files missing, truncated or altered at startup of a real `plans-serve`, and readiness only once
+every graph is loaded and warm.
 
-The batcher-level twin of the first (a failing batch fails only its own requests, the next batch runs) is
-tests/service/test_batching.py::test_failing_batch_fails_only_its_requests; startup through the app (not the
-CLI) is in tests/service/test_settings_render.py.
+An engine failing one batch is in tests/reliability/test_failures.py (over HTTP: only the failing request gets its
+500) and tests/service/test_batching.py::test_failing_batch_fails_only_its_requests; startup through the app (not
+the CLI) is in tests/service/test_settings_render.py.
 """
 from __future__ import annotations
 
@@ -14,48 +14,20 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import httpx
-import numpy as np
 import pytest
 import uvicorn
-from fastapi.testclient import TestClient
 
 from bench.server import free_port
-from export.manifest import write_manifest
+from model.manifest import write_manifest
 from service import runtime as runtime_module
 from service.app import create_app
 from service.engine import Engine
-from tests.service.conftest import free_socket, make_inputs, make_settings, outputs_of, post
-from tests.service.test_batching import direct
+from tests.helpers.net import free_socket
+from tests.helpers.tiny import make_settings
 
 WOTE_GRAPHS = ("style", "learned", "rule", "residual")
-
-
-def test_engine_failure_fails_only_its_batch_with_503_and_the_next_batch_succeeds(tiny):
-    settings = make_settings(tiny, models=["wote"], max_queue_delay_ms=500.0, max_batch_size=16)
-    requests = [make_inputs(tiny.configs["wote"], batch=1, seed=400 + i) for i in range(3)]
-    with TestClient(create_app(settings)) as client:
-        engine = client.app.state.runtime.models["wote"].api.engines["learned"]
-        real, calls = engine.run, []
-
-        def failing_once(feeds, outputs=None):
-            calls.append(len(feeds["ego"]))
-            if len(calls) == 1:
-                raise RuntimeError("injected engine fault")
-            return real(feeds, outputs)
-
-        engine.run = failing_once
-        with ThreadPoolExecutor(3) as pool:  # three requests inside one 500 ms window: one batch
-            failed = list(pool.map(lambda x: post(client, "wote", x), requests))
-        after = post(client, "wote", requests[0])
-    assert calls[0] == 3  # the three shared the failing engine call
-    for r in failed:
-        assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
-        assert "inference failed for this batch" in r.json()["error"] and "injected engine fault" in r.json()["error"]
-    engines = {g: Engine(tiny.model_dir / "wote" / f"{g}.onnx", warmup=False) for g in ("style", "learned")}
-    np.testing.assert_allclose(outputs_of(after)["fused_scores"], direct(engines, requests[0], "learned", 1.0)["fused_scores"], atol=1e-5)
 
 
 def broken_dir(tiny, tmp_path, kind: str):

@@ -9,21 +9,13 @@ type, bad base64, ragged and non-numeric lists, uint8 list out of range; token, 
 """
 from __future__ import annotations
 
-import json
-
 import msgpack
 import numpy as np
 import pytest
 
-from service import codec
-from tests.service.conftest import TINY, make_inputs, outputs_of, post
-from tests.service.test_bad_input import JSN, MSG, good, mp, tensor, wire
-
-OCTET = {"Content-Type": "application/octet-stream"}
-
-
-def js(obj: object) -> bytes:
-    return json.dumps(obj).encode()
+from tests.helpers.bad_requests import CASES
+from tests.helpers.tiny import make_inputs
+from tests.helpers.wire import JSN, MSG, OCTET, good, js, mp, outputs_of, post, tensor, v2, v2_good, wire
 
 
 def dup_msgpack(key: str) -> bytes:
@@ -32,29 +24,6 @@ def dup_msgpack(key: str) -> bytes:
     first = msgpack.packb({key: tensors[key]}, use_bin_type=True)[1:]  # the one pair, without the map header
     rest = msgpack.packb(tensors, use_bin_type=True)[1:]
     return b"\x82\xa6inputs" + bytes([0x80 | (len(tensors) + 1)]) + first + rest + b"\xaaparameters\x80"
-
-
-def v2(specs: list, tail: bytes = b"", header_length: int | str | None = "auto", **top) -> tuple[bytes, dict]:
-    """A V2 body (JSON header + binary tail) and its headers."""
-    head = js({"inputs": specs, **top})
-    headers = dict(OCTET)
-    if header_length == "auto":
-        header_length = len(head)
-    if header_length is not None:
-        headers["Inference-Header-Content-Length"] = str(header_length)
-    return head + tail, headers
-
-
-def v2_good(model: str = "wote", **changes) -> list[dict]:
-    """The V2 specs (JSON data) of a good batch-2 request, with `changes` (name -> spec dict, or None to drop)."""
-    specs = {n: {"name": n, "shape": list(a.shape), "datatype": {"float32": "FP32", "uint8": "UINT8"}[a.dtype.name], "data": a.reshape(-1).tolist()}
-             for n, a in make_inputs(TINY[model], batch=2).items()}
-    for name, spec in changes.items():
-        if spec is None:
-            specs.pop(name)
-        else:
-            specs[name] = {"name": name, **spec}
-    return list(specs.values())
 
 
 EGO = good("ego")  # (2, 3) float32
@@ -96,6 +65,12 @@ V1 = [  # id, model, body, headers, status, text the message must contain
     ("list-too-deep", "wote", js({"inputs": {"ego": [[[[[[[[[[1.0]]]]]]]]]]}}), JSN, 422, "inputs.ego"),
     ("list-of-bools", "wote", js({"inputs": {"ego": [[True, False, True]]}}), JSN, 422, "inputs.ego"),
     ("list-huge-int", "wote", b'{"inputs": {"ego": [[1' + b"0" * 30 + b', 2, 3]]}}', JSN, 422, "inputs.ego"),
+    ("list-with-null", "wote", js({"inputs": {"ego": [[None, 2, 3]]}}), JSN, 422, "inputs.ego"),
+    ("list-mixing-lists-and-numbers", "wote", js({"inputs": {"ego": [[1, 2, 3], 4]}}), JSN, 422, "inputs.ego"),
+    ("msgpack-array-past-the-bound", "wote", mp(parameters={"outputs": ["fused_scores"] * 17}), MSG, 400, "body"),
+    ("msgpack-map-past-the-bound", "wote", mp(wire() | {f"x{i}": 0 for i in range(20)}), MSG, 400, "body"),
+    ("msgpack-ext-type", "wote", msgpack.packb({"inputs": msgpack.ExtType(1, b"x")}), MSG, 400, "body"),
+    ("msgpack-too-many-containers", "wote", mp(parameters={"outputs": [[[]] * 16] * 16}), MSG, 400, "body"),
 ]
 V2 = [
     ("v2-header-not-json", "wote", (b"{inputs", OCTET), 400, "body"),
@@ -161,7 +136,5 @@ def test_server_still_answers_after_every_malformed_request(client, tiny):
 
 
 def test_kinds_of_bad_input_counted():
-    from tests.service.test_bad_input import CASES
-
     kinds = {c[0] for c in CASES} | {c[0] for c in V1} | {c[0] for c in V2}
     assert len(kinds) == len(CASES) + len(V1) + len(V2) >= 25  # no kind repeated across the two tables

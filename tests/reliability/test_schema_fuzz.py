@@ -18,8 +18,9 @@ from hypothesis import strategies as st
 from service import codec
 from service.app import create_app
 from service.engine import Engine
-from tests.service.conftest import make_inputs, make_settings, msgpack_body
-from tests.service.test_batching import direct
+from tests.helpers.reference import direct
+from tests.helpers.tiny import make_inputs, make_settings
+from tests.helpers.wire import msgpack_body
 
 FAST, FULL = 3, 40  # examples per (route, generation mode, model path); FULL gives well over 500 cases
 MODES = (schemathesis.GenerationMode.POSITIVE, schemathesis.GenerationMode.NEGATIVE)

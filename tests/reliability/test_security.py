@@ -17,8 +17,8 @@ from fastapi.testclient import TestClient
 
 from service import codec, deps
 from service.app import create_app
-from tests.service.conftest import ROOT, make_settings
-from tests.service.test_bad_input import TOKEN, auth, mp
+from tests.helpers.tiny import ROOT, make_settings
+from tests.helpers.wire import TOKEN, auth, mp
 
 PUBLIC = {  # routes that answer without the token: health, server metadata and operations
     "GET /v2", "GET /v2/health/live", "GET /v2/health/ready", "GET /v2/models/{model}/ready",

@@ -1,4 +1,5 @@
-"""Micro-batching: concurrent requests share engine calls yet each gets its own answer; limits answer 503/504."""
+"""Micro-batching: concurrent requests share engine calls yet each gets its own answer; limits answer 503/504;
+a failing engine call answers 500 to its own request only."""
 from __future__ import annotations
 
 import asyncio
@@ -13,17 +14,8 @@ from service.client import AsyncClient
 from service.engine import Engine
 from service.errors import ApiError
 from service.model_api import ModelAPI, Params
-from tests.service.conftest import make_inputs, make_settings
-
-
-def direct(engines: dict[str, Engine], inputs: dict[str, np.ndarray], source: str, lam: float) -> dict[str, np.ndarray]:
-    """The same request run straight on ONNX Runtime sessions of its own (style graph first when needed)."""
-    feeds = dict(inputs)
-    if "style" not in feeds:
-        feeds["style"] = engines["style"].run({"history": feeds.pop("history")})["style"]
-    engine = engines[source]
-    feeds["lam"] = np.full(len(feeds["ego"]), lam, np.float32)
-    return engine.run({n: feeds[n] for n in engine.inputs})
+from tests.helpers.reference import direct
+from tests.helpers.tiny import make_inputs, make_settings
 
 
 def counter(url: str, name: str) -> float:
@@ -65,7 +57,7 @@ def run(coro_fn, api: ModelAPI, limits: BatchLimits):
     """Run `coro_fn(batcher)` with a started batcher, stopping it after."""
 
     async def main():
-        batcher = Batcher(api, limits)
+        batcher = Batcher(api.executor, limits)
         batcher.start()
         try:
             return await coro_fn(batcher)
@@ -88,7 +80,7 @@ def test_full_queue_answers_503_with_retry_after(api, tiny):
 
     refused, answers = run(scenario, api, limits)
     assert refused.status == 503 and refused.headers["Retry-After"] == "1"
-    assert [a.batch_size for a in answers] == [2, 2]  # the two queued ones ran as one batch
+    assert [a.engine_batch for a in answers] == [2, 2]  # the two queued ones ran as one batch
 
 
 def test_request_past_its_timeout_gets_504_and_leaves_the_queue(api, tiny):
@@ -115,7 +107,7 @@ def test_failing_batch_fails_only_its_requests(api, tiny):
         return results, after
 
     (failed, ok), after = run(scenario, api, limits)
-    assert isinstance(failed, ApiError) and failed.status == 503
+    assert isinstance(failed, ApiError) and failed.status == 500 and "Retry-After" not in failed.headers
     want = api.engines["learned"].run(good.feeds, ["fused_scores"])["fused_scores"]
     np.testing.assert_array_equal(ok.arrays["fused_scores"], want)
     assert after.arrays["fused_scores"].shape == (1, 8)

@@ -10,7 +10,9 @@ from PIL import Image
 from prometheus_client.parser import text_string_to_metric_families
 
 from service.client import Client, PredictError
-from tests.service.conftest import make_inputs, msgpack_body, torch_reference
+from tests.helpers.reference import torch_reference
+from tests.helpers.tiny import make_inputs
+from tests.helpers.wire import msgpack_body
 
 
 def test_python_client_matches_torch_and_raises_on_error(server, tiny):
@@ -28,7 +30,7 @@ def test_python_client_matches_torch_and_raises_on_error(server, tiny):
 
 def test_json_over_http_with_server_timing(server, tiny):
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=21)
-    r = httpx.post(f"{server}/v1/models/wote/predict", json={"inputs": {n: a.tolist() for n, a in inputs.items()}, "parameters": {"outputs": ["best_anchor"]}})
+    r = httpx.post(f"{server}/v1/models/wote/predict", json={"inputs": {n: a.tolist() for n, a in inputs.items()}, "parameters": {"outputs": ["best_anchor"], "output_format": "base64"}})
     assert r.status_code == 200 and r.headers["content-type"] == "application/json"
     assert "total;dur=" in r.headers["server-timing"]
     feeds = dict(inputs, lam=np.ones(1, np.float32))
@@ -84,7 +86,7 @@ def test_render_returns_a_png_of_four_panels(server, tiny):
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
         img = Image.open(io.BytesIO(r.content))
         img.load()
-        assert img.format == "PNG" and img.width / img.height == cfg.grid_w / cfg.grid_h and img.width >= 512
+        assert img.format == "PNG" and img.width >= 512 and img.height >= 512  # 2 x 2 panels of 256+ px (test_render.py)
 
 
 def test_metrics_parse_and_count_requests_and_stats_summarize(server, tiny):

@@ -2,8 +2,11 @@
 the provider it really runs on, and clear errors for bad model files."""
 from __future__ import annotations
 
+import ast
 import json
 import logging
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +15,12 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
 
-from service.engine import CPU, CUDA, TENSORRT, Engine, ModelLoadError, ProviderOptions, select_providers
+import service
+from model.contract import DIM_RANGES
+from service import engine as engine_module
+from service.engine import CPU, CUDA, PROBE_GRAPH, TENSORRT, Engine, ModelLoadError, ProviderOptions, select_providers
+from service.model_api import dim_limits
+from service.settings import Settings
 
 CONFIG = {"preset": "wote", "num_anchors": 5}
 
@@ -110,16 +118,17 @@ def test_run_bound_reuses_buffers_for_one_shape_and_rebinds_for_another(model_pa
     assert engine._bound is not binding
 
 
-def test_asking_for_cuda_reports_the_provider_really_used(model_path, caplog):
+def test_asking_for_cuda_reports_the_provider_really_used(model_path, caplog, monkeypatch):
+    monkeypatch.setattr(engine_module, "_warned", set())  # the skip warning is once per process
     with caplog.at_level(logging.WARNING, logger="plans.engine"):
         engine = Engine(model_path, providers=(CUDA, CPU), options=ProviderOptions(cuda_graph=True))
     info = engine.describe()
-    assert info["requested_providers"] == [CUDA, CPU] and info["provider"] == engine.session.get_providers()[0]
+    assert info["provider"] == engine.session.get_providers()[0]
     if engine.provider == CUDA:  # a machine with working CUDA libraries
         assert not info["fallback"] and info["cuda_graph"]
-    else:  # this machine: onnxruntime-gpu without CUDA libraries falls back quietly; the engine says so
-        assert info["provider"] == CPU and info["fallback"] and not info["cuda_graph"]
-        assert "runs it on CPUExecutionProvider" in caplog.text
+    else:  # this machine: onnxruntime-gpu without CUDA libraries: CUDA is skipped, with one warning line
+        assert info["provider"] == CPU and info["requested_providers"] == [CPU] and not info["cuda_graph"]
+        assert "not usable on this machine" in caplog.text and "CUDAExecutionProvider" in caplog.text
         feeds = random_feeds(2, 5, 4)
         assert_matches_reference(engine.run_bound(feeds), feeds)  # run_bound still works, without CUDA graphs
 
@@ -128,7 +137,9 @@ def test_providers_the_build_lacks_are_skipped_in_order():
     available = ort.get_available_providers()
     assert select_providers(["NoSuchExecutionProvider", CPU]) == [CPU]
     assert select_providers(["NoSuchExecutionProvider"]) == [CPU]
-    assert select_providers([TENSORRT, CUDA, CPU]) == [p for p in (TENSORRT, CUDA, CPU) if p in available]
+    runs = [p for p in (TENSORRT, CUDA, CPU) if p in available
+            and p in ort.InferenceSession(PROBE_GRAPH, providers=[p]).get_providers()]  # ORT's own answer
+    assert select_providers([TENSORRT, CUDA, CPU]) == runs
 
 
 def test_provider_options_carry_the_cuda_and_tensorrt_settings(tmp_path):
@@ -160,3 +171,44 @@ def test_missing_truncated_and_non_onnx_files_raise_naming_the_file(model_path, 
     other.write_text('{"this": "is JSON, not ONNX"}')
     with pytest.raises(ModelLoadError, match=r"weights\.onnx: not a loadable ONNX model"):
         Engine(other)
+
+
+def with_metadata(path: Path, **props: str) -> Path:
+    model = onnx.load(str(path))
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save_model(model, str(path))
+    return path
+
+
+def test_input_limits_come_from_the_graph_metadata_else_the_contract_tightened_by_settings(tmp_path):
+    plain = Engine(tiny_scorer(tmp_path / "plain.onnx"))  # no dim_ranges metadata: the contract's defaults
+    low, high = DIM_RANGES["anchors"]
+    both = {1: (low, high, "anchors")}
+    assert dim_limits({"learned": plain}, Settings()) == {"anchors": both, "scores": both}
+    narrow = Engine(with_metadata(tiny_scorer(tmp_path / "narrow.onnx"), dim_ranges=json.dumps({"anchors": [3, 7]})))
+    assert dim_limits({"learned": narrow}, Settings())["anchors"] == {1: (3, 7, "anchors")}
+    assert dim_limits({"learned": narrow}, Settings(max_anchors=5))["scores"] == {1: (3, 5, "anchors")}
+    assert dim_limits({"learned": narrow}, Settings(max_anchors=50))["scores"] == {1: (3, 7, "anchors")}
+    assert dim_limits({"a": plain, "b": narrow}, Settings())["anchors"] == {1: (3, 7, "anchors")}  # the tightest
+
+
+def blocked_import(blocked: tuple[str, ...], modules: str) -> subprocess.CompletedProcess:
+    code = f"import sys; sys.modules.update(dict.fromkeys({blocked!r})); import {modules}"  # None: import fails
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+
+
+def test_settings_parse_without_onnxruntime_and_the_service_loads_without_torch():
+    for blocked, modules in [(("onnxruntime",), "service.settings"), (("torch",), "service.app, service.cli")]:
+        done = blocked_import(blocked, modules)
+        assert done.returncode == 0, done.stderr
+    assert blocked_import(("torch",), "export.onnx_export").returncode != 0  # the check itself can fail
+
+
+def test_no_service_module_imports_the_export_package():
+    root = Path(service.__file__).parent
+    for path in root.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not [n for n in names if n.split(".")[0] == "export"], f"{path} imports {names}"

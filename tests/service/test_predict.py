@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from service import codec
-from tests.service.conftest import make_inputs, outputs_of, post, torch_reference
+from tests.helpers.reference import torch_reference
+from tests.helpers.tiny import make_inputs
+from tests.helpers.wire import outputs_of, post
 
 ATOL = 1e-4
 SCORER_OUTPUTS = ("cost_map", "anchor_cost", "fused_scores", "best_anchor")

@@ -1,19 +1,16 @@
-"""Settings parse the environment and refuse bad values; startup names a missing graph; render draws where it should."""
+"""Settings parse the environment and refuse bad values; startup names a missing graph (render: test_render.py)."""
 from __future__ import annotations
 
-import io
 import shutil
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from PIL import Image
 from pydantic import ValidationError
 
-from export.manifest import IntegrityError, write_manifest
+from model.manifest import IntegrityError, write_manifest
 from service.app import create_app
 from service.metrics import Window
-from service.render import colormap, render_png, to_pixels
 from service.settings import Settings
 
 
@@ -66,24 +63,3 @@ def test_window_percentiles_equal_numpy():
     s = w.summary("CPU")
     assert s["requests"] == 500
     assert s["p95_ms"] == pytest.approx(np.percentile(lat * 1e3, 95), abs=1e-3)
-
-
-CFG = {"x_min": 0.0, "x_max": 32.0, "y_min": -32.0, "y_max": 32.0, "grid_h": 8, "grid_w": 8}
-
-
-def test_pixels_put_forward_up_and_left_left():
-    px = to_pixels(np.array([[0.0, 0.0], [32.0, 32.0], [32.0, -32.0]]), CFG, scale=1.0)
-    assert px.tolist() == [[4.0, 8.0], [0.0, 0.0], [8.0, 0.0]]  # ego at bottom centre; far-left at top-left
-
-
-def test_render_puts_a_hot_cell_and_the_best_trajectory_where_they_belong():
-    cost = np.zeros((4, 8, 8), np.float32)
-    cost[0, 7, 0] = 1.0  # dynamic channel, farthest row (x max), first column (y min: rightmost)
-    trajectories = np.array([[[4.0, 16.0], [28.0, 16.0]], [[4.0, -16.0], [28.0, -16.0]]])  # left and right lines
-    png = render_png(cost, trajectories, np.array([0.0, 1.0]), best=1, cfg=CFG)
-    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
-    scale = img.shape[0] // 16  # 2x2 panels of 8 cells
-    hot = img[scale // 2, 8 * scale - scale // 2]  # top-right cell of the dynamic panel
-    assert hot.tolist() == colormap(np.array(1.0), "viridis").tolist()
-    u_best = int(to_pixels(np.array([16.0, -16.0]), CFG, scale)[0])
-    assert img[4 * scale, u_best].tolist() == [255, 255, 255]  # best line drawn white through x = 16 m

@@ -2,9 +2,7 @@
 from __future__ import annotations
 
 import os
-import secrets
 import threading
-import time
 from multiprocessing import shared_memory
 
 import msgpack
@@ -17,15 +15,15 @@ from fastapi.testclient import TestClient
 from service import codec, shm
 from service.app import create_app
 from service.client import Client, PredictError
-from tests.service.conftest import make_inputs, make_settings, outputs_of, post, serve, torch_reference
+from tests.helpers.engine import held_engine
+from tests.helpers.net import serve
+from tests.helpers.reference import torch_reference
+from tests.helpers.shm import REGISTER, V2_TYPES, put, unique
+from tests.helpers.tiny import make_inputs, make_settings
+from tests.helpers.wire import outputs_of, post
 
 TOKEN = "shm-token-for-the-tests"
-V2_TYPES = {"float32": "FP32", "float16": "FP16", "uint8": "UINT8", "int64": "INT64"}
-REGISTER = "/v2/systemsharedmemory/region/{}/register"
-
-
-def unique(stem: str) -> str:
-    return f"plans_test_{stem}_{os.getpid()}_{secrets.token_hex(3)}"
+SHM_TOKEN = "a-shared-memory-only-token"
 
 
 @pytest.fixture(scope="module")
@@ -48,16 +46,6 @@ def segment():
     yield memory
     memory.close()
     memory.unlink()
-
-
-def put(memory: shared_memory.SharedMemory, arrays: dict[str, np.ndarray], offset: int = 0) -> dict[str, dict]:
-    """Arrays back to back from `offset` -> v1 shm tensor references (region named after the object)."""
-    refs = {}
-    for name, arr in arrays.items():
-        np.frombuffer(memory.buf, arr.dtype, arr.size, offset)[:] = arr.reshape(-1)
-        refs[name] = {"shm": memory.name, "offset": offset, "dtype": arr.dtype.name, "shape": list(arr.shape)}
-        offset += arr.nbytes
-    return refs
 
 
 def shm_post(client: TestClient, model: str, refs: dict, parameters: dict | None = None, route: str = "predict"):
@@ -145,25 +133,20 @@ def test_v1_shm_inputs_at_an_offset_in_process(app_client, tiny, segment):
         app_client.post(f"/v2/systemsharedmemory/region/{segment.name}/unregister")
 
 
-def test_unregistering_a_region_in_use_is_409_and_the_request_finishes(tiny, segment):
-    with TestClient(create_app(make_settings(tiny, shared_memory=True, models=["wote"], max_queue_delay_ms=1000.0, max_batch_size=2))) as c:
-        in_use_then_gone(c, tiny, segment)  # a lone request waits in the 1 s batching window, holding its region
-
-
-def in_use_then_gone(app_client: TestClient, tiny, segment) -> None:
+def test_unregistering_a_region_in_use_is_409_and_the_request_finishes(app_client, tiny, segment, monkeypatch):
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=43)
     assert register(app_client, segment).status_code == 200
     refs, answer = put(segment, inputs), {}
-    worker = threading.Thread(target=lambda: answer.setdefault("r", shm_post(app_client, "wote", refs)))
-    worker.start()
-    region = app_client.app.state.runtime.shm.regions[segment.name]
-    deadline = time.monotonic() + 10
-    while not region.leases and worker.is_alive() and time.monotonic() < deadline:  # waits in the 1.5 s batching window
-        time.sleep(0.005)
-    assert region.leases == 1
-    busy = app_client.post(f"/v2/systemsharedmemory/region/{segment.name}/unregister")
-    everything = app_client.post("/v2/systemsharedmemory/unregister")
-    worker.join(timeout=30)
+    with held_engine(monkeypatch) as (entered, release):
+        worker = threading.Thread(target=lambda: answer.setdefault("r", shm_post(app_client, "wote", refs)))
+        worker.start()
+        assert entered.wait(timeout=20)  # parsed, its region leased, in the engine
+        region = app_client.app.state.runtime.shm.regions[segment.name]
+        assert region.leases == 1
+        busy = app_client.post(f"/v2/systemsharedmemory/region/{segment.name}/unregister")
+        everything = app_client.post("/v2/systemsharedmemory/unregister")
+        release.set()
+        worker.join(timeout=30)
     assert busy.status_code == 409 and "in use" in busy.json()["error"]
     assert everything.status_code == 409
     got = outputs_of(answer["r"])
@@ -195,8 +178,11 @@ def test_each_misuse_is_a_4xx_naming_the_field_and_the_server_keeps_serving(app_
             ("register a key with a path", REGISTER.format("x"), {"key": "/../etc/passwd", "byte_size": 8}, 400, "key:"),
             ("register a nested key", REGISTER.format("x"), {"key": "/a/b", "byte_size": 8}, 400, "key:"),
             ("register an absolute path", REGISTER.format("x"), {"key": str(outside), "byte_size": 8}, 400, "key:"),
-            ("register a symlink out of /dev/shm", REGISTER.format("x"), {"key": "/" + link.name, "byte_size": 8}, 400, "key:"),
-            ("register a missing key", REGISTER.format("x"), {"key": "/" + unique("none"), "byte_size": 8}, 400, "key:"),
+            ("register a symlink out of /dev/shm", REGISTER.format("x"), {"key": "/" + link.name, "byte_size": 8}, 403,
+             "key:"),
+            ("register a missing key", REGISTER.format("x"), {"key": "/" + unique("none"), "byte_size": 8}, 403,
+             "key:"),
+            ("register outside the prefix", REGISTER.format("x"), {"key": "/other", "byte_size": 8}, 403, "key:"),
             ("register past the object", REGISTER.format("x"), {"key": "/" + segment.name, "offset": 8, "byte_size": segment.size}, 400, "byte_size:"),
             ("register a taken name", REGISTER.format(segment.name), {"key": "/" + segment.name, "byte_size": 8}, 400, "name:"),
             ("register a negative offset", REGISTER.format("x"), {"key": "/" + segment.name, "offset": -1, "byte_size": 8}, 400, "offset:"),
@@ -228,7 +214,8 @@ def test_each_misuse_is_a_4xx_naming_the_field_and_the_server_keeps_serving(app_
         r = app_client.post("/v2/models/wote/infer", json=too_small)
         assert r.status_code == 400 and r.json()["error"].startswith("outputs.cost_map.parameters.shared_memory_byte_size:"), r.text
         os.ftruncate(small._fd, 1024)  # the owner shrinks the object under a registered region: a 400, not a fault
-        r = shm_post(app_client, "wote", dict(refs, ego={"shm": small.name, "offset": 0, "dtype": "float32", "shape": [1, 3]}))
+        ego = {"shm": small.name, "offset": 2048, "dtype": "float32", "shape": [1, 3]}  # in the region, past the object
+        r = shm_post(app_client, "wote", dict(refs, ego=ego))
         assert r.status_code == 400 and "truncated" in r.json()["error"], r.text
         assert app_client.get(f"/v2/systemsharedmemory/region/nobody/status").status_code == 404
         got = outputs_of(shm_post(app_client, "wote", refs))  # still serving, from the same region
@@ -251,6 +238,17 @@ def test_disabled_by_default_and_behind_the_token(tiny, client, segment):
         auth = {"Authorization": f"Bearer {TOKEN}"}
         assert c.post(REGISTER.format("t"), json={"key": "/" + segment.name, "byte_size": 64}, headers=auth).status_code == 200
         assert c.get("/v2/systemsharedmemory/status", headers=auth).json() == [{"name": "t", "key": "/" + segment.name, "offset": 0, "byte_size": 64}]
+
+
+def test_the_shm_token_guards_the_shared_memory_routes_only(tiny, segment):
+    with TestClient(create_app(make_settings(tiny, shared_memory=True, shm_token=SHM_TOKEN, models=["wote"]))) as c:
+        refused = register(c, segment)
+        assert refused.status_code == 401 and refused.json()["error"].startswith("Plans-Shm-Token:")
+        assert SHM_TOKEN not in refused.text
+        body = {"key": "/" + segment.name, "byte_size": 64}
+        assert c.post(REGISTER.format("t"), json=body, headers={"Plans-Shm-Token": SHM_TOKEN[:-1]}).status_code == 401
+        assert c.post(REGISTER.format("t"), json=body, headers={"Plans-Shm-Token": SHM_TOKEN}).status_code == 200
+        assert post(c, "wote", make_inputs(tiny.configs["wote"], batch=1, seed=45)).status_code == 200
 
 
 def test_client_helper_refuses_arrays_that_do_not_fit(shm_url):

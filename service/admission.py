@@ -1,0 +1,216 @@
+"""Admission control before any body byte is read, and deadlines on what a client sends.
+
+`Admission` is plain ASGI middleware around the whole app. From the request line and headers alone it
+refuses (503 + `Retry-After`, `Connection: close`, nothing read) a request that would take the server past
+its concurrent-request limit, past its budget of body bytes in flight (declared `Content-Length`; a chunked
+body is counted as it arrives) or onto a model queue that is already full. It then bounds the wait for each
+body chunk: a stalled upload ends with 408 and the connection is closed. Health and readiness probes are
+never refused or counted. `HeaderDeadline` does the same for the request line and headers, which uvicorn
+reads before any ASGI code runs. `DecodePool` moves the decoding of large bodies off the event loop.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+from dataclasses import dataclass
+from typing import Any, Awaitable, Callable, TypeVar
+
+from service.errors import ApiError
+
+Scope = dict[str, Any]
+Message = dict[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+T = TypeVar("T")
+
+PROBES = re.compile(r"^/v2/health/(live|ready)$|^/v2/models/[^/]+/ready$")  # never refused, never counted
+INFERENCE = re.compile(r"^/v[12]/models/(?P<model>[^/]+)/(predict|render|infer)$")  # routes that queue work
+PROBE_ROOM = 64  # uvicorn's limit_concurrency is max_connections plus this: probes still pass at the limit
+CLOSE = {"Connection": "close"}  # the rest of a refused or stalled body is never read: the connection goes
+
+
+@dataclass
+class Budget:
+    """What is admitted now: requests and the body bytes they declared (or sent), against their limits."""
+
+    max_requests: int
+    max_bytes: int
+    requests: int = 0
+    bytes: int = 0
+
+    def refusal(self, nbytes: int) -> str | None:
+        """Why a request declaring `nbytes` cannot be admitted now, or None."""
+        if self.requests >= self.max_requests:
+            return f"server: {self.requests} requests in flight, the limit (PLANS_MAX_CONNECTIONS); retry shortly"
+        if self.bytes + nbytes > self.max_bytes:
+            return (f"server: {self.bytes} body bytes in flight and this request declares {nbytes}, over "
+                    f"PLANS_MAX_INFLIGHT_BYTES={self.max_bytes}; retry shortly")
+        return None
+
+
+class Admission:
+    """ASGI middleware: admit or refuse each request from its headers, then time-limit its body chunks."""
+
+    def __init__(self, app: ASGIApp, *, budget: Budget, body_timeout_s: float, max_body_bytes: int,
+                 queue_full: Callable[[str], bool]) -> None:
+        self.app, self.budget, self.body_timeout_s = app, budget, body_timeout_s
+        self.max_body_bytes, self.queue_full = max_body_bytes, queue_full
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or PROBES.match(scope["path"]):
+            await self.app(scope, receive, send)
+            return
+        reserved = min(declared_length(scope), self.max_body_bytes)  # the routes never read past the body limit
+        refusal = self.budget.refusal(reserved) or self._queue_refusal(scope["path"])
+        if refusal is not None:
+            await answer(send, ApiError(503, refusal, {"Retry-After": "1", **CLOSE}))
+            return
+        self.budget.requests += 1
+        self.budget.bytes += reserved
+        body = BodyReader(receive, self.budget, reserved, self.body_timeout_s)
+        started = False
+
+        async def send_started(message: Message) -> None:
+            nonlocal started
+            started = True
+            await send(message)
+
+        try:
+            await self.app(scope, body.receive, send_started)
+        except ApiError as exc:  # raised by the body reader where no route turned it into an answer
+            if started:
+                raise
+            await answer(send, exc)
+        finally:
+            self.budget.requests -= 1
+            self.budget.bytes -= body.held
+
+    def _queue_refusal(self, path: str) -> str | None:
+        match = INFERENCE.match(path)
+        if match is not None and self.queue_full(match["model"]):
+            return f"model: the {match['model']} queue is full (PLANS_QUEUE_LIMIT); retry shortly"
+        return None
+
+
+class BodyReader:
+    """The request's `receive`: each body chunk within `timeout_s` (else 408), bytes past the reservation counted."""
+
+    def __init__(self, receive: Receive, budget: Budget, reserved: int, timeout_s: float) -> None:
+        self._receive, self.budget, self.timeout_s = receive, budget, timeout_s
+        self.held, self.received, self.done = reserved, 0, False
+
+    async def receive(self) -> Message:
+        if self.done:  # the body is in: what remains is waiting for a disconnect, which has no deadline
+            return await self._receive()
+        try:
+            async with asyncio.timeout(self.timeout_s):
+                message = await self._receive()
+        except TimeoutError:
+            self.done = True
+            message = f"body: no data for {self.timeout_s:g} s (PLANS_BODY_TIMEOUT_S); closing the connection"
+            raise ApiError(408, message, CLOSE) from None
+        if message["type"] != "http.request":
+            self.done = True
+            return message
+        self.received += len(message.get("body", b""))
+        self.done = not message.get("more_body", False)
+        self._count_past_reservation()
+        return message
+
+    def _count_past_reservation(self) -> None:
+        """A chunked body (or one longer than declared) is counted against the budget as it arrives."""
+        extra = self.received - self.held
+        if extra <= 0:
+            return
+        self.held += extra
+        self.budget.bytes += extra
+        if self.budget.bytes > self.budget.max_bytes:
+            self.done = True
+            raise ApiError(503, f"body: {self.budget.bytes} body bytes in flight, over PLANS_MAX_INFLIGHT_BYTES="
+                                f"{self.budget.max_bytes}; retry shortly", {"Retry-After": "1", **CLOSE})
+
+
+def declared_length(scope: Scope) -> int:
+    """The request's Content-Length, 0 when absent (chunked bodies are counted as they arrive)."""
+    for name, value in scope["headers"]:
+        if name == b"content-length":
+            return int(value) if value.isdigit() else 0  # uvicorn's parser refuses a malformed length itself
+    return 0
+
+
+async def answer(send: Send, exc: ApiError) -> None:
+    """An error answered straight from ASGI: `{"error": ...}` JSON with the error's headers."""
+    body = json.dumps({"error": exc.message}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    headers += [(k.lower().encode(), v.encode()) for k, v in exc.headers.items()]
+    await send({"type": "http.response.start", "status": exc.status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+class DecodePool:
+    """Decodes a body of `threshold_bytes` or more in a worker thread, at most `concurrency` at a time.
+
+    The event loop keeps serving (probes included) while a large body is parsed; the semaphore bounds how
+    many large bodies are being expanded into arrays at once. Small bodies decode inline: a thread hop
+    costs more than they do.
+    """
+
+    def __init__(self, threshold_bytes: int, concurrency: int) -> None:
+        self.threshold_bytes = threshold_bytes
+        self._slots = asyncio.Semaphore(concurrency)
+
+    async def run(self, nbytes: int, decode: Callable[..., T], *args: Any) -> T:
+        if nbytes < self.threshold_bytes:
+            return decode(*args)
+        async with self._slots:
+            return await asyncio.to_thread(decode, *args)
+
+
+def header_deadline(base: type, timeout_s: float) -> type:
+    """uvicorn's HTTP protocol class `base` with a deadline on each request's line and headers (httptools only).
+
+    uvicorn arms no timer on a new connection, and cancels its keep-alive timer on the first byte of the
+    next request, so a client that sends part of its headers and stops holds the connection for ever (h11
+    bounds their size, `h11_max_incomplete_event_size`, not their time). This closes a connection whose
+    headers are not complete `timeout_s` after it opened or after its request's first byte.
+    """
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol  # here: httptools is optional for uvicorn
+
+    if not issubclass(base, HttpToolsProtocol):
+        return base
+
+    class HeaderDeadline(base):  # type: ignore[misc, valid-type]
+        _deadline: asyncio.TimerHandle | None = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            self._arm()
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self._arm()  # a keep-alive connection's next request: its headers get the same deadline
+
+        def on_headers_complete(self) -> None:
+            self._disarm()
+            super().on_headers_complete()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+        def _arm(self) -> None:
+            self._disarm()
+            self._deadline = self.loop.call_later(timeout_s, self._late)
+
+        def _disarm(self) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+                self._deadline = None
+
+        def _late(self) -> None:
+            if not self.transport.is_closing():
+                self.transport.close()
+
+    return HeaderDeadline

@@ -1,0 +1,201 @@
+"""The gRPC server: `inference.GRPCInferenceService` on the app's event loop, over the app's runtime.
+
+Every RPC goes through the same runtime the HTTP routes use (engines, batcher, metrics, shared-memory registry,
+token, limits), and an ApiError leaves as the gRPC code of its status with the same message. ModelInfer reads
+and writes its tensors as raw bytes without protobuf's copies (`wire.py`); the other RPCs use plain messages.
+"""
+from __future__ import annotations
+
+import asyncio
+import functools
+import hmac
+import logging
+from importlib.metadata import version
+from typing import Any, Awaitable, Callable
+
+import grpc
+
+from service import kserve
+from service.drain import Drain
+from service.errors import ApiError, bad_request
+from service.grpc import codec
+from service.grpc.messages import SERVICE, message, rpc_types
+from service.grpc.status import code_for
+from service.grpc.wire import split_request
+from service.runtime import Runtime
+from service.shm import DISABLED, Registry
+
+log = logging.getLogger("plans.grpc")
+VERSION = version("plans")
+STOP_GRACE_S = 1.0  # on shutdown: how long calls in flight may take (the HTTP drain has waited already)
+Handler = Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]
+
+
+def guarded(authorized: bool) -> Callable[[Handler], Handler]:
+    """Count the call for the drain, check the token when `authorized`, and turn an ApiError into its gRPC code."""
+
+    def wrap(method: Handler) -> Handler:
+        @functools.wraps(method)
+        async def call(self: Servicer, request: Any, context: grpc.aio.ServicerContext) -> Any:
+            self.drain.inflight += 1
+            try:
+                if self.drain.draining and method.__name__ != "ServerLive":  # alive while leaving, as over HTTP
+                    raise ApiError(503, "server: draining for shutdown; retry (another replica will answer)")
+                if authorized:
+                    self.check_token(context)
+                return await method(self, request, context)
+            except ApiError as exc:
+                await context.abort(code_for(exc.status), exc.message)
+            except Exception as exc:  # a bug, not the client's fault: INTERNAL (gRPC would say UNKNOWN)
+                log.exception("%s failed", method.__name__)
+                await context.abort(grpc.StatusCode.INTERNAL, f"server: {type(exc).__name__}: {exc}")
+            finally:
+                self.drain.inflight -= 1
+
+        return call
+
+    return wrap
+
+
+class Servicer:
+    """The RPCs of the Open Inference Protocol that plans serves, and Triton's system shared-memory ones."""
+
+    def __init__(self, runtime: Runtime, drain: Drain) -> None:
+        self.runtime, self.drain = runtime, drain
+
+    def check_token(self, context: grpc.aio.ServicerContext) -> None:
+        """UNAUTHENTICATED unless the `authorization: Bearer <api_token>` metadata matches (constant-time)."""
+        token = self.runtime.settings.api_token
+        if token is None:
+            return
+        given = dict(context.invocation_metadata() or ()).get("authorization", "")
+        scheme, _, value = given.partition(" ")
+        matches = hmac.compare_digest(value.strip().encode(), token.get_secret_value().encode())
+        if scheme.lower() != "bearer" or not matches:
+            raise ApiError(401, "authorization: missing or wrong bearer token (send `authorization: Bearer <token>`)")
+
+    # -- health and metadata -------------------------------------------------------------------------
+    @guarded(authorized=False)
+    async def ServerLive(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        return message("ServerLiveResponse")(live=True)
+
+    @guarded(authorized=False)
+    async def ServerReady(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        return message("ServerReadyResponse")(ready=self.runtime.ready)
+
+    @guarded(authorized=False)
+    async def ModelReady(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        """NOT_FOUND for a model this server does not serve; ready false while it loads."""
+        try:
+            self.runtime.served(request.name)
+        except ApiError as exc:
+            if exc.status != 503:
+                raise
+            return message("ModelReadyResponse")(ready=False)
+        return message("ModelReadyResponse")(ready=True)
+
+    @guarded(authorized=False)
+    async def ServerMetadata(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        shm = ["system_shared_memory"] if self.runtime.shm is not None else []
+        extensions = ["binary_tensor_data", "parameters", *shm]
+        return message("ServerMetadataResponse")(name="plans", version=VERSION, extensions=extensions)
+
+    @guarded(authorized=True)
+    async def ModelMetadata(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        """Every input any cost source takes and every output, as the HTTP metadata lists them."""
+        api = self.runtime.served(request.name).api
+        return message("ModelMetadataResponse")(
+            name=request.name, versions=["1"], platform="onnxruntime_onnx",
+            inputs=[kserve.tensor_metadata(s) for s in api.input_specs().values()],
+            outputs=[kserve.tensor_metadata(s) for s in api.output_specs().values()])
+
+    # -- inference -----------------------------------------------------------------------------------
+    @guarded(authorized=True)
+    async def ModelInfer(self, body: bytes, context: grpc.aio.ServicerContext) -> bytes:
+        """The V2 HTTP infer path with a gRPC decoder and encoder; the call's deadline bounds its wait in the queue."""
+        request, raws = split_request(body)
+        model, runtime = request.model_name, self.runtime
+        with runtime.track(model) as outcome, runtime.lease() as lease:
+            served = runtime.served(model)
+            parsed = codec.decode(request, raws, runtime.settings.max_body_bytes, lease)
+            parameters = dict(parsed.parameters)
+            if parsed.outputs is not None:
+                parameters["outputs"] = list(parsed.outputs)
+            try:
+                async with asyncio.timeout(context.time_remaining()):  # None: the call has no deadline
+                    answer = await runtime.infer(served, parsed.arrays, parameters, outcome)
+            except TimeoutError:
+                raise ApiError(504, "deadline: passed before the answer came (the call left the queue)") from None
+            arrays = answer.outputs()
+            return codec.encode(model, parsed, arrays, outcome.timing(), lease)
+
+    # -- system shared memory ------------------------------------------------------------------------
+    def registry(self) -> Registry:
+        if self.runtime.shm is None:
+            raise bad_request(f"system shared memory: {DISABLED}")
+        return self.runtime.shm
+
+    @guarded(authorized=True)
+    async def SystemSharedMemoryRegister(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        body = {"key": request.key, "offset": request.offset, "byte_size": request.byte_size}
+        self.registry().register(request.name, body)
+        return message("SystemSharedMemoryRegisterResponse")()
+
+    @guarded(authorized=True)
+    async def SystemSharedMemoryUnregister(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        self.registry().unregister(request.name or None)  # no name: every region
+        return message("SystemSharedMemoryUnregisterResponse")()
+
+    @guarded(authorized=True)
+    async def SystemSharedMemoryStatus(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        reply = message("SystemSharedMemoryStatusResponse")()
+        for region in self.registry().status(request.name or None):
+            reply.regions[region["name"]].CopyFrom(reply.RegionStatus(**region))
+        return reply
+
+
+RAW_METHODS = ("ModelInfer",)  # bytes in, bytes out: wire.py does the (de)serializing
+METHODS = ("ServerLive", "ServerReady", "ModelReady", "ServerMetadata", "ModelMetadata", "ModelInfer",
+           "SystemSharedMemoryStatus", "SystemSharedMemoryRegister", "SystemSharedMemoryUnregister")
+
+
+def handlers(servicer: Servicer) -> grpc.GenericRpcHandler:
+    """The service's method handlers; an RPC not listed (ModelConfig, ...) answers UNIMPLEMENTED."""
+    table = {}
+    for name in METHODS:
+        request, response = rpc_types(name)
+        coder = {} if name in RAW_METHODS else {"request_deserializer": request.FromString,
+                                                "response_serializer": response.SerializeToString}
+        table[name] = grpc.unary_unary_rpc_method_handler(getattr(servicer, name), **coder)
+    return grpc.method_handlers_generic_handler(SERVICE, table)
+
+
+def address(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+async def start(runtime: Runtime, drain: Drain) -> grpc.aio.Server | None:
+    """Serve gRPC on grpc_host:grpc_port on the running loop (None when grpc_port is 0); a port taken fails startup."""
+    s = runtime.settings
+    if s.grpc_port == 0:
+        return None
+    # gRPC's SO_REUSEPORT stays on: `plans-serve --workers N` puts N servers on the port, and the kernel spreads calls
+    limit = s.max_body_bytes
+    options = [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit)]
+    server = grpc.aio.server(options=options)
+    server.add_generic_rpc_handlers((handlers(Servicer(runtime, drain)),))
+    where = address(s.grpc_host, s.grpc_port)
+    try:
+        bound = server.add_insecure_port(where)
+    except RuntimeError as exc:
+        raise RuntimeError(f"gRPC: cannot listen on {where} ({exc}); set PLANS_GRPC_PORT (0 turns gRPC off)") from None
+    if bound == 0:
+        raise RuntimeError(f"gRPC: cannot listen on {where}; set PLANS_GRPC_PORT (0 turns gRPC off)")
+    await server.start()
+    log.info("gRPC (Open Inference Protocol) on %s", where)
+    return server
+
+
+async def stop(server: grpc.aio.Server | None) -> None:
+    if server is not None:
+        await server.stop(STOP_GRACE_S)

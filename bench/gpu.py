@@ -16,10 +16,11 @@ import numpy as np
 
 from bench import graphs, report
 from bench.timing import Budget, summarize, time_calls
+from model.contract import PARITY_TOLERANCE
 from service.engine import CPU, CUDA, TENSORRT, Engine, ProviderOptions
 
 BATCHES = (1, 8, 32)
-TOLERANCE = {"fp32": 1e-4, "fp16": 1e-2}
+TOLERANCE = {p: PARITY_TOLERANCE[p] for p in ("fp32", "fp16")}  # the export's parity bounds
 # name -> (providers, options, IO binding, precision)
 CONFIGS = {
     "cpu": ((CPU,), ProviderOptions(), False, "fp32"),

@@ -19,7 +19,7 @@ from export.variants import to_fp16
 from model.checkpoint import load_checkpoint
 from model.config import PRESETS, PlanSConfig, config_from_dict
 from model.examples import example_inputs
-from model.scorer import PlanS
+from model.presets import PlanS
 
 MAIN_GRAPH = {"wote": "learned", "resworld": "coupler"}  # the graph a request runs when it sends a style
 CACHE = Path("runs/bench/models")

@@ -3,13 +3,14 @@ torch eager, ONNX Runtime CPU at every optimisation level and in fp16 (in proces
 to end over each wire transport on loopback; each as a ratio to in-process ONNX Runtime ("all")."""
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from bench import graphs, report, server, wire
+from bench import cli, graphs, grpc_load, report, server, wire
 from bench.floor import graph_floor
 from bench.timing import Budget, summarize, time_calls
 from service.engine import OPT_LEVELS, Engine
@@ -21,7 +22,7 @@ BASELINE = "ort all"
 class Options:
     presets: tuple[str, ...] = ("wote", "resworld")
     batches: tuple[int, ...] = (1, 4, 16)
-    transports: tuple[str, ...] = ("msgpack", "msgpack-fp16", "shm", "shm-copy", "json", "v2")
+    transports: tuple[str, ...] = ("msgpack", "msgpack-fp16", "shm", "shm-copy", "json", "v2", "grpc")
     budget: Budget = field(default_factory=Budget)
     tiny: bool = False
     max_request_mb: float = 700.0  # larger requests are skipped (and say so): memory on a 24 GiB machine
@@ -30,6 +31,25 @@ class Options:
     command: tuple[str, ...] | None = None
     threads: int = 0  # intra-op threads of every ONNX Runtime session, in process and in the service (0: ORT's default)
     name: str = "latency"  # result files: out/<name>.{json,md,png}  # what the result files say reproduces them (default: sys.argv)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    cli.add_results(p, "latency")
+    p.add_argument("--presets", type=cli.names, default="wote,resworld", help="presets to measure, comma-separated")
+    p.add_argument("--batches", type=cli.ints, default="1,4,16", help="batch sizes, comma-separated")
+    p.add_argument("--transports", type=cli.names, default="msgpack,msgpack-fp16,shm,shm-copy,json,v2,grpc",
+                   help="service wire formats (see bench.wire.TRANSPORTS; grpc: bench.grpc_load)")
+    p.add_argument("--iters", type=int, default=200, help="at most this many timed calls per cell")
+    p.add_argument("--seconds", type=float, default=5.0, help="at most this long per cell (at least 3 calls)")
+    p.add_argument("--max-request-mb", type=float, default=700.0, help="larger requests are skipped (and say so)")
+    cli.add_shared(p, "service_env", "threads")
+
+
+def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
+    run(Options(presets=args.presets, batches=args.batches, transports=args.transports,
+                budget=Budget(iters=args.iters, seconds=args.seconds), max_request_mb=args.max_request_mb,
+                service_env=cli.env_pairs(args.service_env), threads=args.threads, **cli.results(args, command)))
+    cli.print_markdown(args)
 
 
 def row(preset: str, batch: int, path: str, times: np.ndarray, flops: float, **extra) -> dict:
@@ -74,7 +94,8 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
                 if mb * (1.4 if transport == "json" else 1.0) > opts.max_request_mb:
                     rows.append({"preset": bm.cfg.name, "batch": batch, "path": path, "skipped": f"request of {mb:.0f} MiB over --max-request-mb"})
                     continue
-                call = wire.TRANSPORTS[transport](srv.url, bm.cfg.name, outputs)
+                call = (grpc_load.GrpcCaller(grpc_load.address(srv), bm.cfg.name, outputs) if transport == "grpc"
+                        else wire.TRANSPORTS[transport](srv.url, bm.cfg.name, outputs))
                 got = call(feeds)
                 expect = reference.run(call.seen(feeds), outputs) if hasattr(call, "seen") else want  # fp16: the rounded inputs
                 for n in outputs:

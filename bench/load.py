@@ -3,13 +3,14 @@ concurrent connections) and open loop (a fixed arrival rate), each for a bounded
 in-process ONNX Runtime throughput of the same graph."""
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from tqdm import tqdm
 
-from bench import graphs, report, server, wire
-from bench.loadgen import Body, run_wrk
+from bench import cli, graphs, grpc_load, report, server, wire
+from bench.loadgen import ROUTES, Body, run_wrk
 from bench.timing import Budget, summarize, time_calls
 from service.engine import Engine
 
@@ -25,6 +26,7 @@ class Options:
     duration_s: float = 10.0
     warmup_s: float = 1.0  # a discarded wrk run before each server's measurements (0: none)
     transport: str = "msgpack"
+    grpc_concurrency: tuple[int, ...] = ()  # closed-loop gRPC runs of the same arrays (bench.grpc_load), channels each
     request_batch: int = 1
     batching: dict[str, int] = field(default_factory=lambda: {"on": 16, "off": 1})  # mode -> PLANS_MAX_BATCH_SIZE
     ort_batch: int = 16
@@ -34,6 +36,28 @@ class Options:
     out: Path = Path("bench/results")
     command: tuple[str, ...] | None = None
     name: str = "load"  # result files: out/<name>.{json,md,png}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    cli.add_results(p, "load")
+    cli.add_shared(p, "preset")
+    p.add_argument("--concurrency", type=cli.ints, default="1,4,16,64", help="closed-loop connections, comma-separated")
+    p.add_argument("--rate-fractions", type=cli.floats, default="0.25,0.5,0.75,0.9",
+                   help="open-loop rates, of the closed-loop peak")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds per run")
+    p.add_argument("--transport", default="msgpack", choices=tuple(ROUTES), help="the request body's wire format")
+    p.add_argument("--grpc-concurrency", type=lambda s: cli.ints(s) if s else (), default="",
+                   help="closed-loop gRPC runs (bench.grpc_load), channels each, comma-separated; empty: none")
+    p.add_argument("--max-batch-size", type=int, default=16, help="PLANS_MAX_BATCH_SIZE with batching on (off is 1)")
+    cli.add_shared(p, "service_env")
+
+
+def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
+    run(Options(preset=args.preset, concurrency=args.concurrency, rate_fractions=args.rate_fractions,
+                duration_s=args.duration, transport=args.transport, batching={"on": args.max_batch_size, "off": 1},
+                grpc_concurrency=args.grpc_concurrency,
+                service_env=cli.env_pairs(args.service_env), **cli.results(args, command)))
+    cli.print_markdown(args)
 
 
 def ort_throughput(bm: graphs.BenchModel, batch: int, budget: Budget) -> dict:
@@ -62,14 +86,16 @@ def run(opts: Options) -> dict:
     bm = graphs.prepare(opts.preset, opts.tiny)
     outputs = [n for n in Engine(bm.onnx_path, warmup=False).outputs if n not in wire.HIDDEN]
     body = wire.BODIES[opts.transport](graphs.feeds(bm, opts.request_batch), outputs)
-    url_path = f"/v1/models/{opts.preset}/predict" if opts.transport != "v2" else f"/v2/models/{opts.preset}/infer"
+    url_path = ROUTES[opts.transport].format(model=opts.preset)
     ort = ort_throughput(bm, opts.ort_batch, opts.budget)
     result = report.header(opts.command) | {"preset": opts.preset, "transport": opts.transport, "request_batch": opts.request_batch,
                                             "request_bytes": len(body.data), "duration_s": opts.duration_s, "weights": bm.weights,
                                             "ort_in_process": ort, "batching": opts.batching, "service_env": {**server.SERVICE_DEFAULTS, **opts.service_env}}
     rows: list[dict] = []
     rates: list[float] = list(opts.rates)
-    total = len(opts.batching) * (len(opts.concurrency) + len(opts.rates or opts.rate_fractions))
+    message = grpc_load.request_message(opts.preset, graphs.feeds(bm, opts.request_batch), outputs)
+    per_mode = len(opts.concurrency) + len(opts.rates or opts.rate_fractions) + len(opts.grpc_concurrency)
+    total = len(opts.batching) * per_mode
     with tqdm(total=total, desc="load", unit="run") as bar:
         for mode, max_batch in opts.batching.items():
             env = {**opts.service_env, "PLANS_MAX_BATCH_SIZE": str(max(max_batch, opts.request_batch))}
@@ -87,6 +113,11 @@ def run(opts: Options) -> dict:
                 for rate in rates:
                     bar.set_postfix_str(f"batching {mode}, open loop, {rate:g} req/s")
                     rows.append(flat(mode, "open", OPEN_CONNECTIONS, rate, measure(srv, url, body, OPEN_CONNECTIONS, opts.duration_s, rate), ort["samples_per_s"]))
+                    bar.update()
+                for n in opts.grpc_concurrency:
+                    bar.set_postfix_str(f"batching {mode}, gRPC closed loop, {n} channels")
+                    measured = grpc_load.measure(srv, message, opts.request_batch, n, opts.duration_s)
+                    rows.append(flat(mode, "closed grpc", n, None, measured, ort["samples_per_s"]))
                     bar.update()
     result["rows"] = rows
     report.write(opts.out, opts.name, result, markdown(result))

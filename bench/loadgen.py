@@ -14,6 +14,9 @@ from pathlib import Path
 
 LUA = Path(__file__).resolve().parent / "post.lua"
 MARK = "PLANS_BENCH_JSON "
+# the plans service's route for each body wrk can send (bench.wire.BODIES)
+ROUTES = {"msgpack": "/v1/models/{model}/predict", "json": "/v1/models/{model}/predict",
+          "v2": "/v2/models/{model}/infer"}
 
 
 @dataclass(frozen=True)

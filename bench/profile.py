@@ -3,6 +3,7 @@ sequential batch-1 requests over one transport for a bounded time while py-spy s
 (every thread, on-CPU samples), and writes the top frames by self and by inclusive samples."""
 from __future__ import annotations
 
+import argparse
 import collections
 import shutil
 import subprocess
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import graphs, report, server, wire
+from bench import cli, graphs, report, server, wire
 from bench.loadgen import wait_bounded
 from service.engine import Engine
 
@@ -29,6 +30,20 @@ class Options:
     out: Path = Path("bench/results")
     command: tuple[str, ...] | None = None
     name: str = "profile"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    cli.add_results(p, "profile")
+    cli.add_shared(p, "preset")
+    p.add_argument("--transport", default="msgpack", help="see bench.wire.TRANSPORTS")
+    p.add_argument("--seconds", type=float, default=10.0, help="how long py-spy samples the server")
+    cli.add_shared(p, "service_env")
+
+
+def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
+    run(Options(preset=args.preset, transport=args.transport, seconds=args.seconds,
+                service_env=cli.env_pairs(args.service_env), **cli.results(args, command)))
+    cli.print_markdown(args)
 
 
 def top_frames(raw: Path, n: int = 25) -> tuple[int, list[tuple[str, int]], list[tuple[str, int]]]:

@@ -94,6 +94,7 @@ class Server:
 def service(model_dir: Path, models: Sequence[str], log: Path, env: dict[str, str] | None = None) -> Server:
     """This project's service (plans-serve) on a free port, settings through its `PLANS_*` environment."""
     port = free_port()
-    settings = {**SERVICE_DEFAULTS, "PLANS_MODEL_DIR": str(model_dir), "PLANS_MODELS": ",".join(models), **(env or {})}
+    settings = {**SERVICE_DEFAULTS, "PLANS_MODEL_DIR": str(model_dir), "PLANS_MODELS": ",".join(models),
+                "PLANS_GRPC_PORT": str(free_port()), **(env or {})}  # gRPC on a free port too (bench.grpc_load.address)
     cmd = [sys.executable, "-m", "service.cli", "--host", HOST, "--port", str(port), "--log-level", "warning"]
     return Server(cmd, port, "/v2/health/ready", log, settings)

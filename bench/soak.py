@@ -4,6 +4,7 @@ It passes with zero errors and RSS growth (last slice's median over the first's,
 concurrency) under `max_rss_growth`."""
 from __future__ import annotations
 
+import argparse
 import math
 import threading
 import time
@@ -13,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from bench import graphs, report, server, wire
-from bench.loadgen import run_wrk
+from bench import cli, graphs, report, server, wire
+from bench.loadgen import ROUTES, run_wrk
 from service.engine import Engine
 
 @dataclass
@@ -35,6 +36,26 @@ class Options:
     out: Path = Path("bench/results/soak")
     command: tuple[str, ...] | None = None
     name: str = "soak"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    cli.add_results(p, "soak", out=Options.out)
+    cli.add_shared(p, "preset")
+    p.add_argument("--connections", type=int, default=32, help="concurrent clients (wrk connections)")
+    p.add_argument("--duration", type=float, default=300.0, help="seconds in all")
+    p.add_argument("--slice", type=float, default=10.0, help="seconds per wrk run (one row of the table)")
+    p.add_argument("--transport", default="msgpack", choices=tuple(ROUTES), help="the request body's wire format")
+    cli.add_shared(p, "service_env")
+
+
+def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
+    """Exits 1 when the soak fails (errors, or RSS growth over the limit), after printing its table."""
+    result = run(Options(preset=args.preset, connections=args.connections, duration_s=args.duration,
+                         slice_s=args.slice, transport=args.transport, service_env=cli.env_pairs(args.service_env),
+                         **cli.results(args, command)))
+    cli.print_markdown(args)
+    if not result["passed"]:
+        raise SystemExit(1)
 
 
 class RssSampler:
@@ -82,7 +103,7 @@ def request_body(root: Path, opts: Options):
 def run(opts: Options) -> dict:
     root = opts.model_dir or graphs.prepare(opts.preset, opts.tiny).root
     body = request_body(root, opts)
-    path = f"/v1/models/{opts.preset}/predict" if opts.transport != "v2" else f"/v2/models/{opts.preset}/infer"
+    path = ROUTES[opts.transport].format(model=opts.preset)
     env = {**opts.service_env, "PLANS_MAX_BATCH_SIZE": str(max(opts.max_batch_size, opts.request_batch))}
     slices = max(1, math.ceil(opts.duration_s / opts.slice_s))
     rows = []

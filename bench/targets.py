@@ -2,10 +2,21 @@
 each speed target's measured ratio, met or not, with the command that measured it (out/README.md)."""
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
+from bench import cli
+
 PRESET = "wote"  # the targets are stated on the wote graph
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    cli.add_results(p, "README")  # --tiny is accepted, as by every subcommand, and has nothing to change here
+
+
+def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
+    print(write(args.out, args.name))
 
 
 def _load(out: Path, name: str) -> dict | None:
@@ -64,8 +75,8 @@ def peer_targets(peers: dict, connections: int = 16) -> list[dict]:
     return out
 
 
-def write(out: Path) -> str:
-    """out/README.md: machine, targets table, the plots and links to every table."""
+def write(out: Path, name: str = "README") -> str:
+    """out/<name>.md: machine, targets table, the plots and links to every table."""
     lat, load, peers = _load(out, "latency"), _load(out, "load"), _load(out, "peers")
     rows = [*(latency_targets(lat) if lat else []), *(load_targets(load) if load else []), *(peer_targets(peers) if peers else [])]
     m = next((r["machine"] for r in (lat, load, peers) if r), {})
@@ -78,11 +89,12 @@ def write(out: Path) -> str:
         lines.append(f"| {r['target']} | {r['measured']:.2f}x | {r['goal']} | {met} | {r['detail']} | `{r['command']}` |")
     if (out / "analysis.md").exists():  # the hand-written reading of these figures, kept beside them
         lines += ["", (out / "analysis.md").read_text().strip()]
-    for name, title in (("latency", "Latency"), ("load", "Load"), ("peers", "Peers"), ("profile", "Profile")):
-        if (out / f"{name}.md").exists():
-            body = "\n".join("#" + ln if ln.startswith("## ") else ln for ln in (out / f"{name}.md").read_text().strip().splitlines())
-            image = [f"![{name}]({name}.png)", ""] if (out / f"{name}.png").exists() else []
+    for part, title in (("latency", "Latency"), ("load", "Load"), ("peers", "Peers"), ("profile", "Profile")):
+        if (out / f"{part}.md").exists():
+            text = (out / f"{part}.md").read_text().strip()
+            body = "\n".join("#" + ln if ln.startswith("## ") else ln for ln in text.splitlines())
+            image = [f"![{part}]({part}.png)", ""] if (out / f"{part}.png").exists() else []
             lines += ["", f"## {title}", "", *image, body]
     text = "\n".join(lines) + "\n"
-    (out / "README.md").write_text(text)
+    (out / f"{name}.md").write_text(text)
     return text

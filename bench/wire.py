@@ -17,11 +17,11 @@ import tritonclient.http as triton
 from tritonclient.utils import np_to_triton_dtype
 
 from bench.loadgen import Body
+from model.contract import HIDDEN_BY_DEFAULT, V2_HEADER
 from service import codec
 from service.client import Client, request_body
 
-HIDDEN = ("cost_logits",)  # the service's default outputs are all the others
-V2_HEADER = "Inference-Header-Content-Length"
+HIDDEN = HIDDEN_BY_DEFAULT  # the service's default outputs are all the others (the bench modules read it here)
 
 
 def split_feeds(feeds: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, float]]:

@@ -20,16 +20,25 @@ from kserve.utils.numpy_codec import from_np_dtype
 HIDDEN = ("cost_logits",)  # the same default outputs as the plans service
 
 
+def session_options(threads: int) -> ort.SessionOptions:
+    """The plans service's settings: `threads` intra-op threads (0: ORT's default), one inter-op thread."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return opts
+
+
 class OnnxModel(kserve.Model):
     """One ONNX Runtime session; `lambda` comes as a request parameter, as in the plans V2 API."""
 
-    def __init__(self, name: str, path: str) -> None:
+    def __init__(self, name: str, path: str, threads: int) -> None:
         super().__init__(name)
-        self.path = path
+        self.path, self.threads = path, threads
         self.load()
 
     def load(self) -> bool:
-        self.session = ort.InferenceSession(self.path, providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(self.path, session_options(self.threads),
+                                            providers=["CPUExecutionProvider"])
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs() if o.name not in HIDDEN]
         self.ready = True
@@ -67,9 +76,11 @@ def main() -> None:
     parser.add_argument("--port", type=int, required=True)
     parser.add_argument("--max-batch-size", type=int, default=1)
     parser.add_argument("--batch-timeout-ms", type=float, default=0.0)
+    parser.add_argument("--threads", type=int, default=0)
     args, _ = parser.parse_known_args()
     bind_loopback()
-    kserve.ModelServer(http_port=args.port, enable_grpc=False, workers=1).start([OnnxModel(args.name, args.model_path)])
+    model = OnnxModel(args.name, args.model_path, args.threads)
+    kserve.ModelServer(http_port=args.port, enable_grpc=False, workers=1).start([model])
 
 
 if __name__ == "__main__":

@@ -17,6 +17,14 @@ import onnxruntime as ort
 HIDDEN = ("cost_logits",)  # the same default outputs as the plans service
 
 
+def session_options(threads: int) -> ort.SessionOptions:
+    """The plans service's settings: `threads` intra-op threads (0: ORT's default), one inter-op thread."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return opts
+
+
 def decode_tensor(t: dict) -> np.ndarray:
     return np.frombuffer(base64.b64decode(t["data"]), dtype=np.dtype(t["dtype"]).newbyteorder("<")).reshape(t["shape"])
 
@@ -28,12 +36,13 @@ def encode_tensor(a: np.ndarray) -> dict:
 class OnnxAPI(ls.LitAPI):
     """decode -> batch (concatenate along B) -> one session run -> unbatch (split by each request's B) -> encode."""
 
-    def __init__(self, path: str, **kwargs) -> None:
+    def __init__(self, path: str, threads: int, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.path = path
+        self.path, self.threads = path, threads
 
     def setup(self, device: str) -> None:
-        self.session = ort.InferenceSession(self.path, providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(self.path, session_options(self.threads),
+                                            providers=["CPUExecutionProvider"])
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs() if o.name not in HIDDEN]
 
@@ -68,8 +77,10 @@ def main() -> None:
     parser.add_argument("--port", type=int, required=True)
     parser.add_argument("--max-batch-size", type=int, default=16)
     parser.add_argument("--batch-timeout-ms", type=float, default=2.0)
+    parser.add_argument("--threads", type=int, default=0)
     args = parser.parse_args()
-    api = OnnxAPI(args.model_path, max_batch_size=args.max_batch_size, batch_timeout=args.batch_timeout_ms / 1000.0)
+    api = OnnxAPI(args.model_path, args.threads, max_batch_size=args.max_batch_size,
+                  batch_timeout=args.batch_timeout_ms / 1000.0)
     server = ls.LitServer(api, accelerator="cpu", workers_per_device=1, timeout=30)
     server.run(host="127.0.0.1", port=args.port, generate_client_file=False)
 

@@ -41,13 +41,18 @@ def test_load_smoke_counts_requests_paces_the_open_loop_and_the_client_costs_les
     assert (tmp_path / "load.png").stat().st_size > 0
 
 
-@pytest.mark.skipif(not all(p.python.exists() for p in PEERS.values()), reason="peer venvs absent: `plans-bench peers` creates them (minutes)")
-def test_peers_smoke_every_server_answers_the_same_and_is_measured(tiny_wote, needs_wrk, tmp_path):
+@pytest.mark.parametrize("peer", sorted(PEERS))
+def test_peers_smoke_each_peer_answers_as_in_process_ort_and_is_measured(peer, tiny_wote, needs_wrk, tmp_path):
     from bench.peers import compare
 
-    result = compare.run(compare.Options(our_protocols=("v2",), concurrency=(2,), duration_s=1.0, warmup_s=0.0, tiny=True, out=tmp_path))  # checks each answer
+    if not PEERS[peer].python.exists():
+        pytest.skip(f"{PEERS[peer].python} absent: `plans-bench peers --peers {peer}` creates it (minutes)")
+    opts = compare.Options(peers=(peer,), our_protocols=("v2",), concurrency=(2,), duration_s=1.0, warmup_s=0.0,
+                           tiny=True, out=tmp_path)
+    result = compare.run(opts)  # checks each server's answer against in-process ORT's
+    protocol = PEERS[peer].protocol
     servers = {(r["server"], r["protocol"]) for r in result["rows"]}
-    assert servers == {("plans", "v2"), ("plans", "json"), ("kserve", "v2"), ("litserve", "json")}
+    assert servers == {("plans", "v2"), ("plans", protocol), (peer, protocol)}
     assert all(r["errors"] == 0 and r["rps"] > 0 for r in result["rows"])
     assert all(r["ours_throughput_x"] == 1.0 for r in result["rows"] if r["server"] == "plans")
 

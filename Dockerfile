@@ -47,8 +47,8 @@ COPY deploy/runtime_requirements.py /tmp/src/deploy/
 RUN python3 /tmp/src/deploy/runtime_requirements.py /tmp/src/pyproject.toml > /tmp/src/requirements.txt \
     && pip install -r /tmp/src/requirements.txt
 COPY service/ /tmp/src/service/
-# the service checks graph files against the export manifest (hashlib and safetensors, no torch)
-COPY export/__init__.py export/manifest.py /tmp/src/export/
+# the service reads the contract, checks graph files against the manifest and shares the CLI help (no torch)
+COPY model/__init__.py model/contract.py model/manifest.py model/cli.py /tmp/src/model/
 RUN pip install --no-deps /tmp/src && rm -rf /tmp/src \
     && useradd --system --uid 10001 --user-group --no-create-home --shell /usr/sbin/nologin plans
 COPY --from=export /src/models/ /opt/plans/models/
@@ -56,7 +56,8 @@ ENV PLANS_MODEL_DIR=/opt/plans/models \
     PLANS_MODELS=wote,resworld \
     PLANS_PROVIDERS=${PROVIDERS}
 USER 10001:10001
-EXPOSE 8000
+# 8000: HTTP (v1, V2, metrics); 8001: the Open Inference Protocol over gRPC (PLANS_GRPC_PORT, as Triton)
+EXPOSE 8000 8001
 HEALTHCHECK --interval=15s --timeout=5s --start-period=120s --retries=3 \
     CMD ["python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v2/health/ready', timeout=4)"]
 # on SIGTERM uvicorn stops accepting, finishes the requests in flight, then shuts the engines down

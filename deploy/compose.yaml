@@ -13,6 +13,7 @@ services:
     init: true
     ports:
       - "8000:8000"
+      - "8001:8001"  # gRPC (Open Inference Protocol); it listens where --host says, 0.0.0.0 in the image
     environment:
       PLANS_MODELS: wote,resworld
       PLANS_MAX_BATCH_SIZE: "32"

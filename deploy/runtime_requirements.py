@@ -1,8 +1,8 @@
 """Print the pinned dependencies the serving image needs: pyproject's, less the training-only ones."""
 from __future__ import annotations
 
+import argparse
 import re
-import sys
 import tomllib
 from pathlib import Path
 
@@ -34,11 +34,14 @@ def select(pyproject: Path, names: list[str]) -> list[str]:
     return found
 
 
-def main(argv: list[str]) -> None:
+def main(argv: list[str] | None = None) -> None:
     """`runtime_requirements.py PYPROJECT [NAME ...]`: the runtime set, or only the named pins."""
-    pyproject, names = Path(argv[0]), argv[1:]
-    print("\n".join(select(pyproject, names) if names else runtime_requirements(pyproject)))
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("pyproject", type=Path, help="the pyproject.toml to read")
+    parser.add_argument("names", nargs="*", default=[], help="print only these distributions' pins")
+    args = parser.parse_args(argv)
+    print("\n".join(select(args.pyproject, args.names) if args.names else runtime_requirements(args.pyproject)))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -45,6 +45,9 @@ spec:
             - name: http
               containerPort: 8000
               protocol: TCP
+            - name: grpc
+              containerPort: 8001
+              protocol: TCP
           envFrom:
             - configMapRef:
                 name: plans-config

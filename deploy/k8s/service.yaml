@@ -13,3 +13,10 @@ spec:
       port: 8000
       targetPort: http
       protocol: TCP
+    # the Open Inference Protocol over gRPC; gRPC keeps one HTTP/2 connection open, so a ClusterIP spreads
+    # clients, not calls: for per-call balancing put a gRPC-aware proxy (or a headless Service) in front
+    - name: grpc
+      port: 8001
+      targetPort: grpc
+      protocol: TCP
+      appProtocol: grpc

@@ -66,6 +66,8 @@ def build(args: dict[str, str]) -> Application:
     """Ray Serve's application builder: settings are checked here, on the driver, before any replica starts."""
     keys = {*DEPLOYMENT_DEFAULTS, "num_replicas"}
     opts = {k: v for k, v in args.items() if k in keys}
-    settings = {k: v for k, v in args.items() if k not in keys}
+    # no gRPC server per replica unless asked: Ray's proxies route HTTP only to our app (Ray's own gRPC proxy wants
+    # Ray-shaped servicers), and replicas sharing a node would share port 8001 unseen by Ray's routing
+    settings = {"grpc_port": 0} | {k: v for k, v in args.items() if k not in keys}
     Settings(**settings)  # a bad value stops `serve run` with the service's own message
     return PlansIngress.options(**deployment_options(opts)).bind(settings)

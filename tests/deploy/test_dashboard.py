@@ -11,8 +11,7 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
 from service import codec
-from tests.deploy.conftest import make_inputs
-from tests.service.conftest import TINY
+from tests.helpers.tiny import TINY, make_inputs
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 PROMQL_WORDS = {"sum", "by", "rate", "histogram_quantile", "le", "label_values", "without", "avg", "max", "min"}

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import yaml
 
+from service.settings import Settings
 from tests.deploy import dockerfile as df
 
 ROOT = df.ROOT
@@ -65,7 +66,7 @@ def test_port_healthcheck_user_and_stop_signal_agree() -> None:
     final = {i.keyword: i for i in df.stage("runtime")}
     cmd = final["CMD"].exec_form()
     port = cmd[cmd.index("--port") + 1]
-    assert final["EXPOSE"].args == port
+    assert final["EXPOSE"].args.split() == [port, str(Settings.model_fields["grpc_port"].default)]  # HTTP, then gRPC
     probe = " ".join(final["HEALTHCHECK"].exec_form())
     assert f"http://127.0.0.1:{port}/v2/health/ready" in probe
     user, group = final["USER"].args.split(":")

@@ -22,7 +22,7 @@ import pytest
 from service.client import Client
 from service.engine import Engine
 from tests.deploy import dockerfile as df
-from tests.deploy.conftest import free_port
+from tests.helpers.net import free_port
 
 
 def absent_from_image() -> set[str]:

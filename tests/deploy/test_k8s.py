@@ -62,8 +62,9 @@ def test_selectors_ports_and_targets_agree() -> None:
         assert res[kind]["spec"]["selector"]["matchLabels"].items() <= labels.items()
     assert res["Service"]["spec"]["selector"].items() <= labels.items()
     ports = {p["name"]: p["containerPort"] for p in container(res)["ports"]}
-    (svc_port,) = res["Service"]["spec"]["ports"]
-    assert svc_port["targetPort"] in ports and ports[svc_port["targetPort"]] == 8000
+    svc_ports = {p["name"]: p for p in res["Service"]["spec"]["ports"]}
+    assert all(p["targetPort"] in ports for p in svc_ports.values())
+    assert ports[svc_ports["http"]["targetPort"]] == 8000 and ports[svc_ports["grpc"]["targetPort"]] == Settings.model_fields["grpc_port"].default
     target = res["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]
     assert (target["kind"], target["name"]) == ("Deployment", res["Deployment"]["metadata"]["name"])
     assert container(res)["envFrom"][0]["configMapRef"]["name"] == res["ConfigMap"]["metadata"]["name"]

@@ -1,6 +1,7 @@
 """`plans-bench latency | load | peers | profile | soak`: measure, print the table, write JSON + markdown + PNG
 to --out; `plans-bench targets`: the headline (each target's measured ratio) from the latest results, as
 out/README.md."""
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,9 @@ def parser(only: str | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="plans-bench", description=__doc__)
     sub = p.add_subparsers(dest="bench", required=True)
     for cmd in SUBCOMMANDS:
-        sp = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help,
-                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        sp = sub.add_parser(
+            cmd.name, help=cmd.help, description=cmd.help, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+        )
         if only in (None, cmd.name):
             cmd.load().add_arguments(sp)
     return p

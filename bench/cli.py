@@ -1,5 +1,6 @@
 """What the `plans-bench` subcommands share: the subcommand record, the list and `--service-env` parsers,
 and the options several subcommands take, each declared once here (`add_shared`)."""
+
 from __future__ import annotations
 
 import argparse
@@ -51,11 +52,23 @@ SHARED: dict[str, tuple[str, dict[str, Any]]] = {
     "tiny": ("--tiny", {"action": "store_true", "help": "tiny configs (smoke runs), not the contract's shapes"}),
     "name": ("--name", {"help": "base name of the result files"}),
     "preset": ("--preset", {"default": "wote", "help": "the preset whose graph is served"}),
-    "service_env": ("--service-env", {"action": "append", "default": [], "metavar": "PLANS_X=V",
-                                      "help": "a setting of the service under test (repeatable)"}),
-    "threads": ("--threads", {"type": int, "default": 0,
-                              "help": "intra-op threads of every ORT session, in process and in the service "
-                                      "(0: ORT's default)"}),
+    "service_env": (
+        "--service-env",
+        {
+            "action": "append",
+            "default": [],
+            "metavar": "PLANS_X=V",
+            "help": "a setting of the service under test (repeatable)",
+        },
+    ),
+    "threads": (
+        "--threads",
+        {
+            "type": int,
+            "default": 0,
+            "help": "intra-op threads of every ORT session, in process and in the service (0: ORT's default)",
+        },
+    ),
 }
 
 

@@ -3,6 +3,7 @@
 FLOPs are 2 per multiply-add of every Conv, Gemm, MatMul and Einsum node, with each node's shapes
 read from one real ONNX Runtime run (no symbolic guessing). Element-wise ops, GridSample, pooling,
 softmax and norms are not counted: they are memory-bound and small next to the contractions."""
+
 from __future__ import annotations
 
 import math
@@ -15,7 +16,9 @@ import onnxruntime as ort
 COUNTED = ("Conv", "Gemm", "MatMul", "Einsum")
 
 
-def node_shapes(path: str | Path, feeds: dict[str, np.ndarray]) -> tuple[list[onnx.NodeProto], dict[str, tuple[int, ...]]]:
+def node_shapes(
+    path: str | Path, feeds: dict[str, np.ndarray]
+) -> tuple[list[onnx.NodeProto], dict[str, tuple[int, ...]]]:
     """The counted nodes and the runtime shape of every tensor they touch (one unoptimised run)."""
     model = onnx.load(str(path))
     nodes = [n for n in model.graph.node if n.op_type in COUNTED]

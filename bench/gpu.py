@@ -3,6 +3,7 @@
 runs it (a provider that falls back to CPU is reported unavailable, not timed). Every provider's
 outputs are checked against the CPU provider's: fp32 within 1e-4, fp16 within 1e-2, as the largest
 absolute difference relative to the output's largest magnitude. Bounded in time as a whole."""
+
 from __future__ import annotations
 
 import argparse
@@ -26,14 +27,21 @@ CONFIGS = {
     "cpu": ((CPU,), ProviderOptions(), False, "fp32"),
     "cuda": ((CUDA,), ProviderOptions(), False, "fp32"),
     "cuda graph+iobinding": ((CUDA,), ProviderOptions(cuda_graph=True), True, "fp32"),
-    "tensorrt fp16": ((TENSORRT, CUDA), ProviderOptions(trt_fp16=True, trt_cache_dir="runs/bench/trt-cache"), False, "fp16"),
+    "tensorrt fp16": (
+        (TENSORRT, CUDA),
+        ProviderOptions(trt_fp16=True, trt_cache_dir="runs/bench/trt-cache"),
+        False,
+        "fp16",
+    ),
 }
 
 
 def card() -> str:
     """The GPU's name from nvidia-smi, or 'no NVIDIA GPU'."""
     try:
-        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True, text=True, timeout=20)
+        out = subprocess.run(
+            ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True, text=True, timeout=20
+        )
         return out.stdout.strip().splitlines()[0] if out.returncode == 0 and out.stdout.strip() else "no NVIDIA GPU"
     except (OSError, subprocess.TimeoutExpired):
         return "no NVIDIA GPU"
@@ -41,12 +49,17 @@ def card() -> str:
 
 def rel_error(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> float:
     """Largest |got - want| / max |want| over the float outputs."""
-    errs = [float(np.max(np.abs(got[n].astype(np.float64) - w)) / max(float(np.max(np.abs(w))), 1e-12))
-            for n, w in want.items() if w.dtype.kind == "f"]
+    errs = [
+        float(np.max(np.abs(got[n].astype(np.float64) - w)) / max(float(np.max(np.abs(w))), 1e-12))
+        for n, w in want.items()
+        if w.dtype.kind == "f"
+    ]
     return max(errs, default=0.0)
 
 
-def measure(name: str, path: Path, feeds: dict[str, np.ndarray], want: dict[str, np.ndarray] | None, budget: Budget) -> dict:
+def measure(
+    name: str, path: Path, feeds: dict[str, np.ndarray], want: dict[str, np.ndarray] | None, budget: Budget
+) -> dict:
     """One provider config at one batch: availability, error against CPU, median and p99."""
     providers, options, bound, precision = CONFIGS[name]
     engine = Engine(path, providers=(*providers, CPU), options=options, warmup=False)
@@ -59,14 +72,25 @@ def measure(name: str, path: Path, feeds: dict[str, np.ndarray], want: dict[str,
         return s | {"status": "reference", "outputs": got}
     err = rel_error(got, want)
     ok = err <= TOLERANCE[precision]
-    return s | {"status": "ok" if ok else f"MISMATCH (rel err {err:.1e} > {TOLERANCE[precision]:g})", "rel_err": err, "outputs": got}
+    return s | {
+        "status": "ok" if ok else f"MISMATCH (rel err {err:.1e} > {TOLERANCE[precision]:g})",
+        "rel_err": err,
+        "outputs": got,
+    }
 
 
 def _hard_limit(signum: int, frame: object) -> None:
     raise TimeoutError("SIGTERM at the script's hard time limit")
 
 
-def cell(name: str, path: Path, feeds: dict[str, np.ndarray], want: dict[str, np.ndarray] | None, budget: Budget, stop_at: float) -> dict:
+def cell(
+    name: str,
+    path: Path,
+    feeds: dict[str, np.ndarray],
+    want: dict[str, np.ndarray] | None,
+    budget: Budget,
+    stop_at: float,
+) -> dict:
     """One provider at one batch size, unless the deadline passed; a provider that fails says why."""
     if time.monotonic() > stop_at:
         return {"status": "skipped (deadline)"}
@@ -99,12 +123,17 @@ def main(argv: list[str] | None = None) -> None:
     try:
         for name in args.configs.split(","):  # provider by provider: the slow TensorRT builds come last
             for preset, batch in cells:
-                r = cell(name, models[preset].onnx_path, feeds[(preset, batch)], want.get((preset, batch)), budget, stop_at)
+                r = cell(
+                    name, models[preset].onnx_path, feeds[(preset, batch)], want.get((preset, batch)), budget, stop_at
+                )
                 if name == "cpu" and "outputs" in r:
                     want[(preset, batch)] = r["outputs"]
                 r.pop("outputs", None)
                 rows.append({"preset": preset, "batch": batch, "config": name, **r})
-                print(f"{preset:9s} B={batch:<3d} {name:22s} {r.get('median_ms', float('nan')):9.3f} ms  {r['status']}", flush=True)
+                print(
+                    f"{preset:9s} B={batch:<3d} {name:22s} {r.get('median_ms', float('nan')):9.3f} ms  {r['status']}",
+                    flush=True,
+                )
     except TimeoutError as exc:  # gpu.sh's hard limit: report what was measured
         print(f"stopped: {exc}", flush=True)
     rows.sort(key=lambda r: (list(models).index(r["preset"]), r["batch"]))
@@ -113,8 +142,16 @@ def main(argv: list[str] | None = None) -> None:
         if "median_ms" in r and (r["preset"], r["batch"]) in base:
             r["speedup_vs_cpu"] = base[(r["preset"], r["batch"])] / r["median_ms"]
     result = report.header(["gpu", *(argv or [])]) | {"card": card(), "tolerance": TOLERANCE, "rows": rows}
-    cols = [("preset", "preset", ""), ("B", "batch", "d"), ("provider", "config", ""), ("median ms", "median_ms", ".3f"),
-            ("p99 ms", "p99_ms", ".3f"), ("x CPU", "speedup_vs_cpu", ".2f"), ("rel err", "rel_err", ".1e"), ("status", "status", "")]
+    cols = [
+        ("preset", "preset", ""),
+        ("B", "batch", "d"),
+        ("provider", "config", ""),
+        ("median ms", "median_ms", ".3f"),
+        ("p99 ms", "p99_ms", ".3f"),
+        ("x CPU", "speedup_vs_cpu", ".2f"),
+        ("rel err", "rel_err", ".1e"),
+        ("status", "status", ""),
+    ]
     result["command"] = "bash bench/gpu.sh " + " ".join(argv or [])
     name = "gpu-" + result["card"].lower().replace(" ", "-")
     report.write(args.out, name, result, f"Card: {result['card']}\n\n" + report.table(rows, cols))

@@ -1,6 +1,7 @@
 """The models a benchmark runs: PLAN-S presets of the contract's full shapes (or tiny ones for smoke
 runs), with the shipped weights when `weights/` has them and seeded random ones otherwise (latency
 does not depend on the weights' values), exported once to ONNX and cached by content."""
+
 from __future__ import annotations
 
 import hashlib
@@ -26,8 +27,27 @@ CACHE = Path("runs/bench/models")
 WEIGHTS = Path("weights")
 SEED = 0
 TINY = {  # every size small, every code path kept: for smoke runs in seconds
-    "wote": {"bev_channels": 8, "grid_h": 16, "grid_w": 16, "num_anchors": 16, "film_hidden": 8, "decoder_hidden": 8, "semantic_h": 16, "semantic_w": 32},
-    "resworld": {"bev_channels": 16, "grid_h": 20, "grid_w": 20, "prior_grid": 10, "query_dim": 32, "ffn_hidden": 32, "style_dim": 8, "film_hidden": 8, "decoder_hidden": 8},
+    "wote": {
+        "bev_channels": 8,
+        "grid_h": 16,
+        "grid_w": 16,
+        "num_anchors": 16,
+        "film_hidden": 8,
+        "decoder_hidden": 8,
+        "semantic_h": 16,
+        "semantic_w": 32,
+    },
+    "resworld": {
+        "bev_channels": 16,
+        "grid_h": 20,
+        "grid_w": 20,
+        "prior_grid": 10,
+        "query_dim": 32,
+        "ffn_hidden": 32,
+        "style_dim": 8,
+        "film_hidden": 8,
+        "decoder_hidden": 8,
+    },
 }
 
 
@@ -76,7 +96,9 @@ def prepare(preset: str, tiny: bool = False, cache: Path = CACHE) -> BenchModel:
     cfg = bench_config(preset, tiny)
     model, weights, sha = build_model(cfg)
     exporter = Path(sys.modules[export_preset.__module__].__file__).read_bytes()  # a changed exporter re-exports
-    key = hashlib.sha256(f"{cfg.to_json()}|{sha}|{torch.__version__}|{onnx.__version__}".encode() + exporter).hexdigest()[:16]
+    key = hashlib.sha256(
+        f"{cfg.to_json()}|{sha}|{torch.__version__}|{onnx.__version__}".encode() + exporter
+    ).hexdigest()[:16]
     root = Path(cache) / key
     if not root.exists():  # export beside it, then rename: a killed run never leaves half a model directory
         tmp = root.with_name(f"{key}.tmp-{os.getpid()}")

@@ -6,6 +6,7 @@ N connections), each sending one pre-serialized ModelInferRequest and waiting fo
 is up. It drives closed loops only (no fixed arrival rate, so no open-loop rows), and it is Python: at a few
 thousand calls/s its own CPU competes with the server's on a small machine, which its `client_cpu_s` reports.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -59,8 +60,13 @@ class GrpcCaller:
             tensor = tg.InferInput(name, list(arr.shape), np_to_triton_dtype(arr.dtype))
             tensor.set_data_from_numpy(arr)
             tensors.append(tensor)
-        result = self.client.infer(self.model, tensors, outputs=[tg.InferRequestedOutput(n) for n in self.outputs],
-                                   parameters=params, client_timeout=TIMEOUT_S)
+        result = self.client.infer(
+            self.model,
+            tensors,
+            outputs=[tg.InferRequestedOutput(n) for n in self.outputs],
+            parameters=params,
+            client_timeout=TIMEOUT_S,
+        )
         timing = result.get_response().parameters
         self.last_timing = {k.removesuffix("_ms"): v.double_param for k, v in timing.items()}
         return {n: result.as_numpy(n) for n in self.outputs}
@@ -105,8 +111,15 @@ def closed_loop(target: str, message: bytes, samples: int, connections: int, dur
     ms = np.asarray(latencies) * 1e3
     pct = {f"p{q}": float(np.percentile(ms, q)) if ms.size else float("nan") for q in (50, 95, 99)}
     done = len(latencies)
-    return {"rps": done / elapsed, "samples_per_s": done * samples / elapsed, "latency_ms": pct, "errors": errors,
-            "late": 0, "requests": done + errors, "client_cpu_s": sum(me.cpu_times()[:2]) - cpu0}
+    return {
+        "rps": done / elapsed,
+        "samples_per_s": done * samples / elapsed,
+        "latency_ms": pct,
+        "errors": errors,
+        "late": 0,
+        "requests": done + errors,
+        "client_cpu_s": sum(me.cpu_times()[:2]) - cpu0,
+    }
 
 
 def measure(srv: server.Server, message: bytes, samples: int, connections: int, duration_s: float) -> dict:

@@ -1,6 +1,7 @@
 """`plans-bench latency`: per preset and batch size, the median and p99 of one call through each path:
 torch eager, ONNX Runtime CPU at every optimisation level and in fp16 (in process), and the service end
 to end over each wire transport on loopback; each as a ratio to in-process ONNX Runtime ("all")."""
+
 from __future__ import annotations
 
 import argparse
@@ -37,8 +38,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     cli.add_results(p, "latency")
     p.add_argument("--presets", type=cli.names, default="wote,resworld", help="presets to measure, comma-separated")
     p.add_argument("--batches", type=cli.ints, default="1,4,16", help="batch sizes, comma-separated")
-    p.add_argument("--transports", type=cli.names, default="msgpack,msgpack-fp16,shm,shm-copy,json,v2,grpc",
-                   help="service wire formats (see bench.wire.TRANSPORTS; grpc: bench.grpc_load)")
+    p.add_argument(
+        "--transports",
+        type=cli.names,
+        default="msgpack,msgpack-fp16,shm,shm-copy,json,v2,grpc",
+        help="service wire formats (see bench.wire.TRANSPORTS; grpc: bench.grpc_load)",
+    )
     p.add_argument("--iters", type=int, default=200, help="at most this many timed calls per cell")
     p.add_argument("--seconds", type=float, default=5.0, help="at most this long per cell (at least 3 calls)")
     p.add_argument("--max-request-mb", type=float, default=700.0, help="larger requests are skipped (and say so)")
@@ -46,17 +51,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
-    run(Options(presets=args.presets, batches=args.batches, transports=args.transports,
-                budget=Budget(iters=args.iters, seconds=args.seconds), max_request_mb=args.max_request_mb,
-                service_env=cli.env_pairs(args.service_env), threads=args.threads, **cli.results(args, command)))
+    run(
+        Options(
+            presets=args.presets,
+            batches=args.batches,
+            transports=args.transports,
+            budget=Budget(iters=args.iters, seconds=args.seconds),
+            max_request_mb=args.max_request_mb,
+            service_env=cli.env_pairs(args.service_env),
+            threads=args.threads,
+            **cli.results(args, command),
+        )
+    )
     cli.print_markdown(args)
 
 
 def row(preset: str, batch: int, path: str, times: np.ndarray, flops: float, **extra) -> dict:
     """One table row: stats, per-sample time and achieved GFLOP/s."""
     s = summarize(times)
-    return {"preset": preset, "batch": batch, "path": path, **s, "per_sample_ms": s["median_ms"] / batch,
-            "gflops": flops * batch / (s["median_ms"] / 1e3) / 1e9, **extra}
+    return {
+        "preset": preset,
+        "batch": batch,
+        "path": path,
+        **s,
+        "per_sample_ms": s["median_ms"] / batch,
+        "gflops": flops * batch / (s["median_ms"] / 1e3) / 1e9,
+        **extra,
+    }
 
 
 def in_process(bm: graphs.BenchModel, opts: Options, flops: float) -> list[dict]:
@@ -67,11 +88,21 @@ def in_process(bm: graphs.BenchModel, opts: Options, flops: float) -> list[dict]
     try:
         engines["ort fp16"] = Engine(graphs.fp16_path(bm), optimization="all", threads=opts.threads)
     except Exception as exc:  # an fp16 kernel the CPU provider lacks: report it, keep going
-        rows += [{"preset": bm.cfg.name, "batch": b, "path": "ort fp16", "skipped": f"{type(exc).__name__}: {str(exc)[:160]}"} for b in opts.batches]
+        rows += [
+            {
+                "preset": bm.cfg.name,
+                "batch": b,
+                "path": "ort fp16",
+                "skipped": f"{type(exc).__name__}: {str(exc)[:160]}",
+            }
+            for b in opts.batches
+        ]
     for batch in opts.batches:
         inputs, feeds = graphs.torch_inputs(bm, batch), graphs.feeds(bm, batch)
         with torch.inference_mode():
-            rows.append(row(bm.cfg.name, batch, "torch eager", time_calls(lambda: module(**inputs), opts.budget), flops))
+            rows.append(
+                row(bm.cfg.name, batch, "torch eager", time_calls(lambda: module(**inputs), opts.budget), flops)
+            )
         for name, engine in engines.items():
             rows.append(row(bm.cfg.name, batch, name, time_calls(lambda: engine.run(feeds), opts.budget), flops))
     return rows
@@ -92,14 +123,32 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
             for transport in opts.transports:
                 path = f"service {transport}"
                 if mb * (1.4 if transport == "json" else 1.0) > opts.max_request_mb:
-                    rows.append({"preset": bm.cfg.name, "batch": batch, "path": path, "skipped": f"request of {mb:.0f} MiB over --max-request-mb"})
+                    rows.append(
+                        {
+                            "preset": bm.cfg.name,
+                            "batch": batch,
+                            "path": path,
+                            "skipped": f"request of {mb:.0f} MiB over --max-request-mb",
+                        }
+                    )
                     continue
-                call = (grpc_load.GrpcCaller(grpc_load.address(srv), bm.cfg.name, outputs) if transport == "grpc"
-                        else wire.TRANSPORTS[transport](srv.url, bm.cfg.name, outputs))
+                call = (
+                    grpc_load.GrpcCaller(grpc_load.address(srv), bm.cfg.name, outputs)
+                    if transport == "grpc"
+                    else wire.TRANSPORTS[transport](srv.url, bm.cfg.name, outputs)
+                )
                 got = call(feeds)
-                expect = reference.run(call.seen(feeds), outputs) if hasattr(call, "seen") else want  # fp16: the rounded inputs
+                expect = (
+                    reference.run(call.seen(feeds), outputs) if hasattr(call, "seen") else want
+                )  # fp16: the rounded inputs
                 for n in outputs:
-                    np.testing.assert_allclose(got[n], expect[n], rtol=getattr(call, "rtol", 1e-4), atol=getattr(call, "atol", 1e-5), err_msg=f"{path} {n}")
+                    np.testing.assert_allclose(
+                        got[n],
+                        expect[n],
+                        rtol=getattr(call, "rtol", 1e-4),
+                        atol=getattr(call, "atol", 1e-5),
+                        err_msg=f"{path} {n}",
+                    )
                 timings: list[dict[str, float]] = []
 
                 def once() -> None:
@@ -108,7 +157,11 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
 
                 times = time_calls(once, opts.budget)
                 call.close()
-                server_ms = {k: float(np.median([t[k] for t in timings if k in t])) for k in ("queue", "compute", "total") if any(k in t for t in timings)}
+                server_ms = {
+                    k: float(np.median([t[k] for t in timings if k in t]))
+                    for k in ("queue", "compute", "total")
+                    if any(k in t for t in timings)
+                }
                 rows.append(row(bm.cfg.name, batch, path, times, flops, request_mib=mb, server_ms=server_ms or None))
     return rows
 
@@ -123,7 +176,10 @@ def add_ratios(rows: list[dict]) -> None:
 
 def run(opts: Options) -> dict:
     """Every preset, every batch, every path; returns the result dict (also written to opts.out)."""
-    result = report.header(opts.command) | {"budget": vars(opts.budget), "service_env": {**server.SERVICE_DEFAULTS, **opts.service_env}}
+    result = report.header(opts.command) | {
+        "budget": vars(opts.budget),
+        "service_env": {**server.SERVICE_DEFAULTS, **opts.service_env},
+    }
     rows, floors = [], {}
     for preset in opts.presets:
         bm = graphs.prepare(preset, opts.tiny)
@@ -139,15 +195,51 @@ def run(opts: Options) -> dict:
 
 
 def markdown(result: dict) -> str:
-    cols = [("preset", "preset", ""), ("B", "batch", "d"), ("path", "path", ""), ("median ms", "median_ms", ".3f"),
-            ("p99 ms", "p99_ms", ".3f"), ("x ORT", "ratio_to_ort", ".2f"), ("ms/sample", "per_sample_ms", ".3f"),
-            ("GFLOP/s", "gflops", ".1f"), ("n", "n", "d")]
-    floor_rows = [{"preset": p, **f, "mflops": f["flops_per_sample"] / 1e6, "in_mib": f["input_bytes_per_sample"] / 2**20,
-                   "out_mib": f["output_bytes_per_sample"] / 2**20, "w_mib": f["weight_bytes"] / 2**20} for p, f in result["floor"].items()]
-    floor_cols = [("preset", "preset", ""), ("graph", "graph", ""), ("MFLOP/sample", "mflops", ".1f"), ("input MiB/sample", "in_mib", ".3f"),
-                  ("output MiB/sample", "out_mib", ".3f"), ("weights MiB", "w_mib", ".3f"), ("weights", "weights", "")]
-    skipped = [f"- {r['preset']} B={r['batch']} {r['path']}: skipped ({r['skipped']})" for r in result["rows"] if "skipped" in r]
-    return "\n\n".join(["## Floor", report.table(floor_rows, floor_cols), "## Latency", report.table([r for r in result["rows"] if "median_ms" in r], cols), "\n".join(skipped)])
+    cols = [
+        ("preset", "preset", ""),
+        ("B", "batch", "d"),
+        ("path", "path", ""),
+        ("median ms", "median_ms", ".3f"),
+        ("p99 ms", "p99_ms", ".3f"),
+        ("x ORT", "ratio_to_ort", ".2f"),
+        ("ms/sample", "per_sample_ms", ".3f"),
+        ("GFLOP/s", "gflops", ".1f"),
+        ("n", "n", "d"),
+    ]
+    floor_rows = [
+        {
+            "preset": p,
+            **f,
+            "mflops": f["flops_per_sample"] / 1e6,
+            "in_mib": f["input_bytes_per_sample"] / 2**20,
+            "out_mib": f["output_bytes_per_sample"] / 2**20,
+            "w_mib": f["weight_bytes"] / 2**20,
+        }
+        for p, f in result["floor"].items()
+    ]
+    floor_cols = [
+        ("preset", "preset", ""),
+        ("graph", "graph", ""),
+        ("MFLOP/sample", "mflops", ".1f"),
+        ("input MiB/sample", "in_mib", ".3f"),
+        ("output MiB/sample", "out_mib", ".3f"),
+        ("weights MiB", "w_mib", ".3f"),
+        ("weights", "weights", ""),
+    ]
+    skipped = [
+        f"- {r['preset']} B={r['batch']} {r['path']}: skipped ({r['skipped']})"
+        for r in result["rows"]
+        if "skipped" in r
+    ]
+    return "\n\n".join(
+        [
+            "## Floor",
+            report.table(floor_rows, floor_cols),
+            "## Latency",
+            report.table([r for r in result["rows"] if "median_ms" in r], cols),
+            "\n".join(skipped),
+        ]
+    )
 
 
 def plot(result: dict, path: Path) -> None:

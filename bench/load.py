@@ -1,6 +1,7 @@
 """`plans-bench load`: the service under wrk on loopback, micro-batching on and off, closed loop (N
 concurrent connections) and open loop (a fixed arrival rate), each for a bounded time; against the
 in-process ONNX Runtime throughput of the same graph."""
+
 from __future__ import annotations
 
 import argparse
@@ -42,21 +43,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     cli.add_results(p, "load")
     cli.add_shared(p, "preset")
     p.add_argument("--concurrency", type=cli.ints, default="1,4,16,64", help="closed-loop connections, comma-separated")
-    p.add_argument("--rate-fractions", type=cli.floats, default="0.25,0.5,0.75,0.9",
-                   help="open-loop rates, of the closed-loop peak")
+    p.add_argument(
+        "--rate-fractions",
+        type=cli.floats,
+        default="0.25,0.5,0.75,0.9",
+        help="open-loop rates, of the closed-loop peak",
+    )
     p.add_argument("--duration", type=float, default=10.0, help="seconds per run")
     p.add_argument("--transport", default="msgpack", choices=tuple(ROUTES), help="the request body's wire format")
-    p.add_argument("--grpc-concurrency", type=lambda s: cli.ints(s) if s else (), default="",
-                   help="closed-loop gRPC runs (bench.grpc_load), channels each, comma-separated; empty: none")
+    p.add_argument(
+        "--grpc-concurrency",
+        type=lambda s: cli.ints(s) if s else (),
+        default="",
+        help="closed-loop gRPC runs (bench.grpc_load), channels each, comma-separated; empty: none",
+    )
     p.add_argument("--max-batch-size", type=int, default=16, help="PLANS_MAX_BATCH_SIZE with batching on (off is 1)")
     cli.add_shared(p, "service_env")
 
 
 def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
-    run(Options(preset=args.preset, concurrency=args.concurrency, rate_fractions=args.rate_fractions,
-                duration_s=args.duration, transport=args.transport, batching={"on": args.max_batch_size, "off": 1},
-                grpc_concurrency=args.grpc_concurrency,
-                service_env=cli.env_pairs(args.service_env), **cli.results(args, command)))
+    run(
+        Options(
+            preset=args.preset,
+            concurrency=args.concurrency,
+            rate_fractions=args.rate_fractions,
+            duration_s=args.duration,
+            transport=args.transport,
+            batching={"on": args.max_batch_size, "off": 1},
+            grpc_concurrency=args.grpc_concurrency,
+            service_env=cli.env_pairs(args.service_env),
+            **cli.results(args, command),
+        )
+    )
     cli.print_markdown(args)
 
 
@@ -76,10 +94,23 @@ def measure(srv: server.Server, url: str, body: Body, connections: int, duration
 
 def flat(mode: str, loop: str, connections: int, rate: float | None, r: dict, ort_sps: float) -> dict:
     lat = r["latency_ms"]
-    return {"mode": mode, "loop": loop, "connections": connections, "offered_rps": rate, "rps": r["rps"], "samples_per_s": r["samples_per_s"],
-            "p50_ms": lat["p50"], "p95_ms": lat["p95"], "p99_ms": lat["p99"], "errors": r["errors"], "late": r["late"],
-            "requests": r["requests"], "client_cpu_s": r["client_cpu_s"], "server_cpu_s": r["server_cpu_s"],
-            "ratio_to_ort": r["samples_per_s"] / ort_sps}
+    return {
+        "mode": mode,
+        "loop": loop,
+        "connections": connections,
+        "offered_rps": rate,
+        "rps": r["rps"],
+        "samples_per_s": r["samples_per_s"],
+        "p50_ms": lat["p50"],
+        "p95_ms": lat["p95"],
+        "p99_ms": lat["p99"],
+        "errors": r["errors"],
+        "late": r["late"],
+        "requests": r["requests"],
+        "client_cpu_s": r["client_cpu_s"],
+        "server_cpu_s": r["server_cpu_s"],
+        "ratio_to_ort": r["samples_per_s"] / ort_sps,
+    }
 
 
 def run(opts: Options) -> dict:
@@ -88,9 +119,17 @@ def run(opts: Options) -> dict:
     body = wire.BODIES[opts.transport](graphs.feeds(bm, opts.request_batch), outputs)
     url_path = ROUTES[opts.transport].format(model=opts.preset)
     ort = ort_throughput(bm, opts.ort_batch, opts.budget)
-    result = report.header(opts.command) | {"preset": opts.preset, "transport": opts.transport, "request_batch": opts.request_batch,
-                                            "request_bytes": len(body.data), "duration_s": opts.duration_s, "weights": bm.weights,
-                                            "ort_in_process": ort, "batching": opts.batching, "service_env": {**server.SERVICE_DEFAULTS, **opts.service_env}}
+    result = report.header(opts.command) | {
+        "preset": opts.preset,
+        "transport": opts.transport,
+        "request_batch": opts.request_batch,
+        "request_bytes": len(body.data),
+        "duration_s": opts.duration_s,
+        "weights": bm.weights,
+        "ort_in_process": ort,
+        "batching": opts.batching,
+        "service_env": {**server.SERVICE_DEFAULTS, **opts.service_env},
+    }
     rows: list[dict] = []
     rates: list[float] = list(opts.rates)
     message = grpc_load.request_message(opts.preset, graphs.feeds(bm, opts.request_batch), outputs)
@@ -105,14 +144,25 @@ def run(opts: Options) -> dict:
                     run_wrk(url, body, 4, opts.warmup_s)  # warm-up, discarded
                 for n in opts.concurrency:
                     bar.set_postfix_str(f"batching {mode}, closed loop, {n} connections")
-                    rows.append(flat(mode, "closed", n, None, measure(srv, url, body, n, opts.duration_s), ort["samples_per_s"]))
+                    rows.append(
+                        flat(mode, "closed", n, None, measure(srv, url, body, n, opts.duration_s), ort["samples_per_s"])
+                    )
                     bar.update()
                 if not rates:  # the same offered rates for every mode: fractions of the first mode's closed-loop peak
                     peak = max(r["rps"] for r in rows)
                     rates = [round(f * peak, 1) for f in opts.rate_fractions]
                 for rate in rates:
                     bar.set_postfix_str(f"batching {mode}, open loop, {rate:g} req/s")
-                    rows.append(flat(mode, "open", OPEN_CONNECTIONS, rate, measure(srv, url, body, OPEN_CONNECTIONS, opts.duration_s, rate), ort["samples_per_s"]))
+                    rows.append(
+                        flat(
+                            mode,
+                            "open",
+                            OPEN_CONNECTIONS,
+                            rate,
+                            measure(srv, url, body, OPEN_CONNECTIONS, opts.duration_s, rate),
+                            ort["samples_per_s"],
+                        )
+                    )
                     bar.update()
                 for n in opts.grpc_concurrency:
                     bar.set_postfix_str(f"batching {mode}, gRPC closed loop, {n} channels")
@@ -127,13 +177,27 @@ def run(opts: Options) -> dict:
 
 def markdown(result: dict) -> str:
     ort = result["ort_in_process"]
-    cols = [("batching", "mode", ""), ("loop", "loop", ""), ("conns", "connections", "d"), ("offered req/s", "offered_rps", ".1f"),
-            ("req/s", "rps", ".1f"), ("samples/s", "samples_per_s", ".1f"), ("x ORT B=%d" % ort["batch"], "ratio_to_ort", ".2f"),
-            ("p50 ms", "p50_ms", ".2f"), ("p95 ms", "p95_ms", ".2f"), ("p99 ms", "p99_ms", ".2f"), ("errors", "errors", "d"),
-            ("late", "late", "d"), ("client CPU s", "client_cpu_s", ".2f"), ("server CPU s", "server_cpu_s", ".2f")]
-    head = (f"{result['preset']}, {result['transport']} requests of B={result['request_batch']} ({result['request_bytes'] / 2**20:.2f} MiB), "
-            f"{result['duration_s']:g} s per run; in-process ONNX Runtime at B={ort['batch']}: {ort['samples_per_s']:.1f} samples/s "
-            f"(median {ort['median_ms']:.2f} ms). `late`: open-loop arrivals that found every connection busy.")
+    cols = [
+        ("batching", "mode", ""),
+        ("loop", "loop", ""),
+        ("conns", "connections", "d"),
+        ("offered req/s", "offered_rps", ".1f"),
+        ("req/s", "rps", ".1f"),
+        ("samples/s", "samples_per_s", ".1f"),
+        ("x ORT B=%d" % ort["batch"], "ratio_to_ort", ".2f"),
+        ("p50 ms", "p50_ms", ".2f"),
+        ("p95 ms", "p95_ms", ".2f"),
+        ("p99 ms", "p99_ms", ".2f"),
+        ("errors", "errors", "d"),
+        ("late", "late", "d"),
+        ("client CPU s", "client_cpu_s", ".2f"),
+        ("server CPU s", "server_cpu_s", ".2f"),
+    ]
+    head = (
+        f"{result['preset']}, {result['transport']} requests of B={result['request_batch']} ({result['request_bytes'] / 2**20:.2f} MiB), "
+        f"{result['duration_s']:g} s per run; in-process ONNX Runtime at B={ort['batch']}: {ort['samples_per_s']:.1f} samples/s "
+        f"(median {ort['median_ms']:.2f} ms). `late`: open-loop arrivals that found every connection busy."
+    )
     return head + "\n\n" + report.table(result["rows"], cols)
 
 
@@ -154,7 +218,9 @@ def plot(result: dict, path: Path) -> None:
         axes[1].plot(n, [r["p99_ms"] for r in closed], "o-", label=f"batching {mode}")
         axes[2].plot([r["offered_rps"] for r in opened], [r["p99_ms"] for r in opened], "o-", label=f"batching {mode}")
     axes[0].axhline(ort, color="k", ls="--", label=f"in-process ORT B={result['ort_in_process']['batch']}")
-    for ax, title, ylabel in zip(axes, ("closed loop: throughput", "closed loop: p99", "open loop: p99"), ("samples/s", "p99 ms", "p99 ms")):
+    for ax, title, ylabel in zip(
+        axes, ("closed loop: throughput", "closed loop: p99", "open loop: p99"), ("samples/s", "p99 ms", "p99 ms")
+    ):
         ax.set_title(f"{result['preset']} {title}")
         ax.set_ylabel(ylabel)
         ax.legend(fontsize=8)

@@ -1,6 +1,7 @@
 """The load generator: Debian's `wrk` (C, epoll, one thread) POSTing one fixed body through `post.lua`,
 closed loop (N connections) or open loop (a fixed arrival rate). Its own CPU time is measured too, to
 show that it costs less than the server it drives."""
+
 from __future__ import annotations
 
 import json
@@ -15,8 +16,11 @@ from pathlib import Path
 LUA = Path(__file__).resolve().parent / "post.lua"
 MARK = "PLANS_BENCH_JSON "
 # the plans service's route for each body wrk can send (bench.wire.BODIES)
-ROUTES = {"msgpack": "/v1/models/{model}/predict", "json": "/v1/models/{model}/predict",
-          "v2": "/v2/models/{model}/infer"}
+ROUTES = {
+    "msgpack": "/v1/models/{model}/predict",
+    "json": "/v1/models/{model}/predict",
+    "v2": "/v2/models/{model}/infer",
+}
 
 
 @dataclass(frozen=True)
@@ -37,14 +41,30 @@ def wrk_binary() -> str:
     return path
 
 
-def run_wrk(url: str, body: Body, connections: int, duration_s: float, rate: float = 0.0, timeout_s: float = 10.0) -> dict:
+def run_wrk(
+    url: str, body: Body, connections: int, duration_s: float, rate: float = 0.0, timeout_s: float = 10.0
+) -> dict:
     """One wrk run: throughput, latency percentiles (ms), errors, and the client's CPU seconds."""
     with tempfile.NamedTemporaryFile(prefix="plans-bench-", suffix=".body") as f:
         f.write(body.data)
         f.flush()
-        env = {**os.environ, "PLANS_BENCH_BODY": f.name, "PLANS_BENCH_CONTENT_TYPE": body.content_type,
-               "PLANS_BENCH_HEADER": body.header, "PLANS_BENCH_RATE": str(rate)}
-        cmd = [wrk_binary(), "-t1", f"-c{connections}", f"-d{max(1, round(duration_s))}s", f"--timeout={timeout_s:g}s", "-s", str(LUA), url]
+        env = {
+            **os.environ,
+            "PLANS_BENCH_BODY": f.name,
+            "PLANS_BENCH_CONTENT_TYPE": body.content_type,
+            "PLANS_BENCH_HEADER": body.header,
+            "PLANS_BENCH_RATE": str(rate),
+        }
+        cmd = [
+            wrk_binary(),
+            "-t1",
+            f"-c{connections}",
+            f"-d{max(1, round(duration_s))}s",
+            f"--timeout={timeout_s:g}s",
+            "-s",
+            str(LUA),
+            url,
+        ]
         with tempfile.TemporaryFile() as out:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
             usage = wait_bounded(proc, duration_s + timeout_s + 30)
@@ -74,7 +94,7 @@ def parse(text: str, samples: int, client_cpu_s: float) -> dict:
     lines = [ln for ln in text.splitlines() if ln.startswith(MARK)]
     if not lines:
         raise RuntimeError(f"wrk printed no result:\n{text[-2000:]}")
-    r = json.loads(lines[-1][len(MARK):])
+    r = json.loads(lines[-1][len(MARK) :])
     seconds = r["duration_us"] / 1e6
     ok = r["requests"] - r["errors"]["status"]
     return {

@@ -1,6 +1,7 @@
 """`plans-bench profile`: where one request's time goes in the server. Starts the service, sends
 sequential batch-1 requests over one transport for a bounded time while py-spy samples the server
 (every thread, on-CPU samples), and writes the top frames by self and by inclusive samples."""
+
 from __future__ import annotations
 
 import argparse
@@ -41,8 +42,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
-    run(Options(preset=args.preset, transport=args.transport, seconds=args.seconds,
-                service_env=cli.env_pairs(args.service_env), **cli.results(args, command)))
+    run(
+        Options(
+            preset=args.preset,
+            transport=args.transport,
+            seconds=args.seconds,
+            service_env=cli.env_pairs(args.service_env),
+            **cli.results(args, command),
+        )
+    )
     cli.print_markdown(args)
 
 
@@ -73,8 +81,22 @@ def run(opts: Options) -> dict:
         call = wire.TRANSPORTS[opts.transport](srv.url, opts.preset, outputs)
         for _ in range(10):
             call(feeds)
-        cmd = [spy, "record", "-p", str(srv.proc.pid), "-d", str(int(opts.seconds) + 1), "-r", str(opts.rate_hz),
-               "-f", "raw", "-o", str(raw), "--threads", "--nonblocking"]
+        cmd = [
+            spy,
+            "record",
+            "-p",
+            str(srv.proc.pid),
+            "-d",
+            str(int(opts.seconds) + 1),
+            "-r",
+            str(opts.rate_hz),
+            "-f",
+            "raw",
+            "-o",
+            str(raw),
+            "--threads",
+            "--nonblocking",
+        ]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         times, timings, t0 = [], [], time.perf_counter()
         while time.perf_counter() - t0 < opts.seconds and len(times) < 100_000:
@@ -85,15 +107,27 @@ def run(opts: Options) -> dict:
         wait_bounded(proc, opts.seconds + 60)
         call.close()
     total, own, incl = top_frames(raw)
-    server_ms = {k: float(np.median([t[k] for t in timings if k in t])) for k in ("queue", "compute", "total") if any(k in t for t in timings)}
-    result = report.header(opts.command) | {"preset": opts.preset, "transport": opts.transport, "requests": len(times),
-                                            "client_median_ms": float(np.median(times) * 1e3), "server_ms": server_ms, "samples": total,
-                                            "self": own, "inclusive": incl}
+    server_ms = {
+        k: float(np.median([t[k] for t in timings if k in t]))
+        for k in ("queue", "compute", "total")
+        if any(k in t for t in timings)
+    }
+    result = report.header(opts.command) | {
+        "preset": opts.preset,
+        "transport": opts.transport,
+        "requests": len(times),
+        "client_median_ms": float(np.median(times) * 1e3),
+        "server_ms": server_ms,
+        "samples": total,
+        "self": own,
+        "inclusive": incl,
+    }
     rows = lambda frames: [{"frame": f[:140], "samples": k, "share": 100 * k / total} for f, k in frames]  # noqa: E731
     cols = [("frame", "frame", ""), ("samples", "samples", "d"), ("%", "share", ".1f")]
-    md = (f"{opts.preset}, sequential B=1 {opts.transport} requests for {opts.seconds:g} s: {len(times)} requests, client median "
-          f"{result['client_median_ms']:.2f} ms, server (Server-Timing medians) {server_ms}. py-spy at {opts.rate_hz} Hz, "
-          f"all threads, on-CPU samples only (idle waits left out).\n\n### By self samples\n\n{report.table(rows(own), cols)}\n\n### By inclusive samples\n\n{report.table(rows(incl), cols)}")
+    md = (
+        f"{opts.preset}, sequential B=1 {opts.transport} requests for {opts.seconds:g} s: {len(times)} requests, client median "
+        f"{result['client_median_ms']:.2f} ms, server (Server-Timing medians) {server_ms}. py-spy at {opts.rate_hz} Hz, "
+        f"all threads, on-CPU samples only (idle waits left out).\n\n### By self samples\n\n{report.table(rows(own), cols)}\n\n### By inclusive samples\n\n{report.table(rows(incl), cols)}"
+    )
     report.write(opts.out, opts.name, result, md)
     return result
-

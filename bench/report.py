@@ -1,14 +1,15 @@
 """What every result file carries: the machine, the command, the time; and markdown tables."""
+
 from __future__ import annotations
 
 import json
 import os
 import platform
 import sys
-from datetime import datetime, timezone
+from collections.abc import Sequence
+from datetime import UTC, datetime
 from importlib.metadata import version
 from pathlib import Path
-from typing import Sequence
 
 import onnxruntime as ort
 
@@ -43,13 +44,14 @@ def header(command: Sequence[str] | None = None) -> dict[str, object]:
     """The common head of a result JSON."""
     return {
         "command": " ".join(["plans-bench", *(command if command is not None else sys.argv[1:])]),
-        "utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "machine": machine(),
     }
 
 
 def table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     """A markdown table: columns are (title, key, format); a missing value prints as '-'."""
+
     def cell(row: dict, key: str, fmt: str) -> str:
         value = row.get(key)
         return "-" if value is None else format(value, fmt)
@@ -65,6 +67,8 @@ def write(out: Path, name: str, result: dict, markdown: str) -> None:
     result["machine"]["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     (out / f"{name}.json").write_text(json.dumps(result, indent=2) + "\n")
     m = result["machine"]
-    head = (f"`{result['command']}` at {result['utc']} on {m['cores']} x {m['cpu']}, {m['memory_gib']} GiB, "
-            f"load average {m['load_average_1_5_15']} at the start, {m['load_average_end']} at the end (1/5/15 min)\n\n")
+    head = (
+        f"`{result['command']}` at {result['utc']} on {m['cores']} x {m['cpu']}, {m['memory_gib']} GiB, "
+        f"load average {m['load_average_1_5_15']} at the start, {m['load_average_end']} at the end (1/5/15 min)\n\n"
+    )
     (out / f"{name}.md").write_text(head + markdown + "\n")

@@ -1,4 +1,5 @@
 """Servers under test as subprocesses on free loopback ports: this service (plans-serve) or a peer."""
+
 from __future__ import annotations
 
 import os
@@ -8,8 +9,8 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import psutil
 
@@ -27,7 +28,15 @@ def free_port() -> int:
 class Server:
     """A server process, its log file and its CPU time; started on enter, stopped on exit (bounded waits)."""
 
-    def __init__(self, cmd: Sequence[str], port: int, ready_path: str, log: Path, env: dict[str, str] | None = None, start_timeout_s: float = 180.0) -> None:
+    def __init__(
+        self,
+        cmd: Sequence[str],
+        port: int,
+        ready_path: str,
+        log: Path,
+        env: dict[str, str] | None = None,
+        start_timeout_s: float = 180.0,
+    ) -> None:
         self.cmd, self.port, self.ready_path, self.log = list(cmd), port, ready_path, Path(log)
         self.env = {**os.environ, **(env or {})}
         self.start_timeout_s = start_timeout_s
@@ -40,7 +49,9 @@ class Server:
     def __enter__(self) -> Server:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log, "wb")
-        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
+        )
         try:
             self._wait_ready()
         except BaseException:
@@ -52,7 +63,9 @@ class Server:
         deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.cmd[0]} exited with {self.proc.returncode} before it was ready; see {self.log}")
+                raise RuntimeError(
+                    f"{self.cmd[0]} exited with {self.proc.returncode} before it was ready; see {self.log}"
+                )
             try:
                 with urllib.request.urlopen(self.url + self.ready_path, timeout=2) as r:
                     if r.status == 200:
@@ -94,7 +107,12 @@ class Server:
 def service(model_dir: Path, models: Sequence[str], log: Path, env: dict[str, str] | None = None) -> Server:
     """This project's service (plans-serve) on a free port, settings through its `PLANS_*` environment."""
     port = free_port()
-    settings = {**SERVICE_DEFAULTS, "PLANS_MODEL_DIR": str(model_dir), "PLANS_MODELS": ",".join(models),
-                "PLANS_GRPC_PORT": str(free_port()), **(env or {})}  # gRPC on a free port too (bench.grpc_load.address)
+    settings = {
+        **SERVICE_DEFAULTS,
+        "PLANS_MODEL_DIR": str(model_dir),
+        "PLANS_MODELS": ",".join(models),
+        "PLANS_GRPC_PORT": str(free_port()),
+        **(env or {}),
+    }  # gRPC on a free port too (bench.grpc_load.address)
     cmd = [sys.executable, "-m", "service.cli", "--host", HOST, "--port", str(port), "--log-level", "warning"]
     return Server(cmd, port, "/v2/health/ready", log, settings)

@@ -2,6 +2,7 @@
 time, in slices; throughput, p99 and errors per slice, and the server's RSS (psutil) sampled throughout.
 It passes with zero errors and RSS growth (last slice's median over the first's, after a warm-up at full
 concurrency) under `max_rss_growth`."""
+
 from __future__ import annotations
 
 import argparse
@@ -17,6 +18,7 @@ import psutil
 from bench import cli, graphs, report, server, wire
 from bench.loadgen import ROUTES, run_wrk
 from service.engine import Engine
+
 
 @dataclass
 class Options:
@@ -50,9 +52,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
     """Exits 1 when the soak fails (errors, or RSS growth over the limit), after printing its table."""
-    result = run(Options(preset=args.preset, connections=args.connections, duration_s=args.duration,
-                         slice_s=args.slice, transport=args.transport, service_env=cli.env_pairs(args.service_env),
-                         **cli.results(args, command)))
+    result = run(
+        Options(
+            preset=args.preset,
+            connections=args.connections,
+            duration_s=args.duration,
+            slice_s=args.slice,
+            transport=args.transport,
+            service_env=cli.env_pairs(args.service_env),
+            **cli.results(args, command),
+        )
+    )
     cli.print_markdown(args)
     if not result["passed"]:
         raise SystemExit(1)
@@ -113,13 +123,38 @@ def run(opts: Options) -> dict:
             for i in range(slices):
                 t0 = time.monotonic() - rss.start
                 r = run_wrk(srv.url + path, body, opts.connections, opts.slice_s)
-                rows.append({"slice": i, "start_s": round(t0, 2), "seconds": r["seconds"], "requests": r["requests"], "ok": r["ok"], "rps": r["rps"], "p50_ms": r["latency_ms"]["p50"],
-                             "p99_ms": r["latency_ms"]["p99"], "max_ms": r["latency_ms"]["max"], "errors": r["errors"],
-                             "errors_by_kind": r["errors_by_kind"], "rss_mib": rss.rss() / 2**20})
-    result = report.header(opts.command) | {"preset": opts.preset, "transport": opts.transport, "connections": opts.connections,
-                                            "duration_s": opts.duration_s, "slice_s": opts.slice_s, "request_batch": opts.request_batch,
-                                            "request_bytes": len(body.data), "service_env": {**server.SERVICE_DEFAULTS, **env}, "rows": rows,
-                                            "rss_samples": [[round(t, 2), b] for t, b in rss.samples]} | summary(rows, rss.samples, opts)
+                rows.append(
+                    {
+                        "slice": i,
+                        "start_s": round(t0, 2),
+                        "seconds": r["seconds"],
+                        "requests": r["requests"],
+                        "ok": r["ok"],
+                        "rps": r["rps"],
+                        "p50_ms": r["latency_ms"]["p50"],
+                        "p99_ms": r["latency_ms"]["p99"],
+                        "max_ms": r["latency_ms"]["max"],
+                        "errors": r["errors"],
+                        "errors_by_kind": r["errors_by_kind"],
+                        "rss_mib": rss.rss() / 2**20,
+                    }
+                )
+    result = (
+        report.header(opts.command)
+        | {
+            "preset": opts.preset,
+            "transport": opts.transport,
+            "connections": opts.connections,
+            "duration_s": opts.duration_s,
+            "slice_s": opts.slice_s,
+            "request_batch": opts.request_batch,
+            "request_bytes": len(body.data),
+            "service_env": {**server.SERVICE_DEFAULTS, **env},
+            "rows": rows,
+            "rss_samples": [[round(t, 2), b] for t, b in rss.samples],
+        }
+        | summary(rows, rss.samples, opts)
+    )
     report.write(opts.out, opts.name, result, markdown(result))
     plot(result, opts.out / f"{opts.name}.png")
     return result
@@ -136,23 +171,43 @@ def summary(rows: list[dict], samples: list[tuple[float, int]], opts: Options) -
     late = [(t, b) for t, b in samples if t >= samples[-1][0] / 2]  # the second half: a leak keeps a slope there
     slope = float(np.polyfit([t for t, _ in late], [b for _, b in late], 1)[0]) * 60 / 2**20 if len(late) > 2 else 0.0
     errors = sum(r["errors"] for r in rows)
-    return {"total_requests": sum(r["requests"] for r in rows), "errors": errors, "rps": ok / seconds if seconds else 0.0,
-            "p99_ms_worst_slice": max(r["p99_ms"] for r in rows), "p99_ms_median_slice": float(np.median([r["p99_ms"] for r in rows])),
-            "rss_mib_first": float(np.median(first)) / 2**20, "rss_mib_last": float(np.median(last)) / 2**20,
-            "rss_mib_max": max(b for _, b in samples) / 2**20, "rss_growth": growth, "rss_slope_mib_per_min_second_half": slope,
-            "passed": errors == 0 and growth < opts.max_rss_growth, "max_rss_growth": opts.max_rss_growth}
+    return {
+        "total_requests": sum(r["requests"] for r in rows),
+        "errors": errors,
+        "rps": ok / seconds if seconds else 0.0,
+        "p99_ms_worst_slice": max(r["p99_ms"] for r in rows),
+        "p99_ms_median_slice": float(np.median([r["p99_ms"] for r in rows])),
+        "rss_mib_first": float(np.median(first)) / 2**20,
+        "rss_mib_last": float(np.median(last)) / 2**20,
+        "rss_mib_max": max(b for _, b in samples) / 2**20,
+        "rss_growth": growth,
+        "rss_slope_mib_per_min_second_half": slope,
+        "passed": errors == 0 and growth < opts.max_rss_growth,
+        "max_rss_growth": opts.max_rss_growth,
+    }
 
 
 def markdown(result: dict) -> str:
     verdict = "PASS" if result["passed"] else "FAIL"
-    head = (f"{verdict}: {result['connections']} concurrent clients, {result['preset']} {result['transport']} B={result['request_batch']} "
-            f"({result['request_bytes']} bytes), {result['duration_s']:g} s in {len(result['rows'])} slices: {result['total_requests']} requests, "
-            f"{result['rps']:.1f} req/s, {result['errors']} errors, p99 {result['p99_ms_median_slice']:.2f} ms (median slice; worst "
-            f"{result['p99_ms_worst_slice']:.2f} ms), server RSS {result['rss_mib_first']:.1f} -> {result['rss_mib_last']:.1f} MiB "
-            f"({100 * result['rss_growth']:+.2f} %, limit {100 * result['max_rss_growth']:.0f} %; max {result['rss_mib_max']:.1f} MiB; "
-            f"{result['rss_slope_mib_per_min_second_half']:+.3f} MiB/min over the second half).")
-    cols = [("slice", "slice", "d"), ("start s", "start_s", ".1f"), ("requests", "requests", "d"), ("req/s", "rps", ".1f"),
-            ("p50 ms", "p50_ms", ".2f"), ("p99 ms", "p99_ms", ".2f"), ("max ms", "max_ms", ".2f"), ("errors", "errors", "d"), ("RSS MiB", "rss_mib", ".1f")]
+    head = (
+        f"{verdict}: {result['connections']} concurrent clients, {result['preset']} {result['transport']} B={result['request_batch']} "
+        f"({result['request_bytes']} bytes), {result['duration_s']:g} s in {len(result['rows'])} slices: {result['total_requests']} requests, "
+        f"{result['rps']:.1f} req/s, {result['errors']} errors, p99 {result['p99_ms_median_slice']:.2f} ms (median slice; worst "
+        f"{result['p99_ms_worst_slice']:.2f} ms), server RSS {result['rss_mib_first']:.1f} -> {result['rss_mib_last']:.1f} MiB "
+        f"({100 * result['rss_growth']:+.2f} %, limit {100 * result['max_rss_growth']:.0f} %; max {result['rss_mib_max']:.1f} MiB; "
+        f"{result['rss_slope_mib_per_min_second_half']:+.3f} MiB/min over the second half)."
+    )
+    cols = [
+        ("slice", "slice", "d"),
+        ("start s", "start_s", ".1f"),
+        ("requests", "requests", "d"),
+        ("req/s", "rps", ".1f"),
+        ("p50 ms", "p50_ms", ".2f"),
+        ("p99 ms", "p99_ms", ".2f"),
+        ("max ms", "max_ms", ".2f"),
+        ("errors", "errors", "d"),
+        ("RSS MiB", "rss_mib", ".1f"),
+    ]
     return head + "\n\n" + report.table(result["rows"], cols)
 
 

@@ -1,9 +1,10 @@
 """Bounded timing loops and the statistics every benchmark reports."""
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -34,4 +35,9 @@ def time_calls(fn: Callable[[], object], budget: Budget) -> np.ndarray:
 def summarize(times_s: np.ndarray) -> dict[str, float]:
     """Median, p99 and mean in milliseconds, and the sample count."""
     ms = np.asarray(times_s) * 1e3
-    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()), "n": int(ms.size)}
+    return {
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+        "n": int(ms.size),
+    }

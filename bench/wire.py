@@ -3,12 +3,13 @@
 
 `TRANSPORTS` maps a transport name to a caller class: `caller(url, model, outputs)(feeds) -> outputs`.
 A new transport (fp16 on the wire, shared memory) is one more entry."""
+
 from __future__ import annotations
 
 import http.client
 import json
 import re
-from typing import Callable
+from collections.abc import Callable
 from urllib.parse import urlsplit
 
 import msgpack
@@ -37,7 +38,11 @@ def batch_of(feeds: dict[str, np.ndarray]) -> int:
 def msgpack_body(feeds: dict[str, np.ndarray]) -> Body:
     """The v1 msgpack request, as `service.client` encodes it."""
     inputs, params = split_feeds(feeds)
-    return Body(request_body({**inputs, **({"lam": params["lambda"]} if params else {})}), codec.MSGPACK, samples=batch_of(feeds))
+    return Body(
+        request_body({**inputs, **({"lam": params["lambda"]} if params else {})}),
+        codec.MSGPACK,
+        samples=batch_of(feeds),
+    )
 
 
 def json_body(feeds: dict[str, np.ndarray]) -> Body:
@@ -94,7 +99,9 @@ class V1Caller:
 
     def __call__(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         body = self.body(feeds)
-        self.conn.request("POST", self.path, body=body.data, headers={"Content-Type": body.content_type, "Accept": self.fmt})
+        self.conn.request(
+            "POST", self.path, body=body.data, headers={"Content-Type": body.content_type, "Accept": self.fmt}
+        )
         r = self.conn.getresponse()
         data = r.read()
         if r.status != 200:
@@ -186,6 +193,12 @@ class ShmCopyCaller(ShmCaller):
     copy_each_call = True
 
 
-TRANSPORTS: dict[str, type] = {"msgpack": V1Caller, "json": JsonCaller, "v2": V2Caller, "msgpack-fp16": Fp16Caller, "shm": ShmCaller,
-                               "shm-copy": ShmCopyCaller}
+TRANSPORTS: dict[str, type] = {
+    "msgpack": V1Caller,
+    "json": JsonCaller,
+    "v2": V2Caller,
+    "msgpack-fp16": Fp16Caller,
+    "shm": ShmCaller,
+    "shm-copy": ShmCopyCaller,
+}
 SHM_TRANSPORTS = ("shm", "shm-copy")  # need the server's PLANS_SHARED_MEMORY=true

@@ -1,4 +1,5 @@
 """Print the pinned dependencies the serving image needs: pyproject's, less the training-only ones."""
+
 from __future__ import annotations
 
 import argparse

@@ -1,5 +1,6 @@
 """`plans-export`: checkpoints -> verified ONNX graphs (fp32, ORT-optimised, optional fp16), a manifest,
 and optionally a Triton model repository."""
+
 from __future__ import annotations
 
 import argparse
@@ -7,8 +8,9 @@ import contextlib
 import logging
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
@@ -58,13 +60,22 @@ def export_graph_files(model, graph: str, root: Path, meta: dict[str, str], fp16
         "parity": checks,
         "export_seconds": round(seconds, 2),
     }
-    log.info("%s/%s: exported in %.1f s, worst rel. error %s, fused %s", meta["preset"], graph, seconds,
-             {v: f"{max(c['rel_error'].values()):.1e}" for v, c in checks.items()}, entry["fused_ops"])
+    log.info(
+        "%s/%s: exported in %.1f s, worst rel. error %s, fused %s",
+        meta["preset"],
+        graph,
+        seconds,
+        {v: f"{max(c['rel_error'].values()):.1e}" for v, c in checks.items()},
+        entry["fused_ops"],
+    )
     return entry
 
 
 def export_checkpoint(
-    checkpoint: str | Path, out_dir: str | Path, fp16: bool = False, triton_repo: str | Path | None = None,
+    checkpoint: str | Path,
+    out_dir: str | Path,
+    fp16: bool = False,
+    triton_repo: str | Path | None = None,
     dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
 ) -> dict[str, Any]:
     """Export every graph of one checkpoint to out_dir/<preset>/ with manifest.json; returns the manifest."""
@@ -121,12 +132,22 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="plans-export", description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--checkpoint", action="append", help="a .safetensors checkpoint (repeat for several presets)")
     parser.add_argument("--weights-dir", help="export every *.safetensors checkpoint in this dir")
-    parser.add_argument("--out", required=True, help="output dir: <out>/<preset>/<graph>[.opt|.fp16].onnx + manifest.json")
+    parser.add_argument(
+        "--out", required=True, help="output dir: <out>/<preset>/<graph>[.opt|.fp16].onnx + manifest.json"
+    )
     parser.add_argument("--fp16", action="store_true", help="also write <graph>.fp16.onnx (fp32 on the wire)")
     parser.add_argument("--triton-repo", help="also lay out a Triton model repository here")
-    parser.add_argument("--if-stale", action="store_true", help="skip a checkpoint whose export in --out is intact and current")
-    parser.add_argument("--dim-range", type=dim_range, action="append", default=[], metavar="NAME=MIN:MAX",
-                        help=f"narrow or widen one dynamic dim (the service enforces it); defaults: {DIM_RANGES}")
+    parser.add_argument(
+        "--if-stale", action="store_true", help="skip a checkpoint whose export in --out is intact and current"
+    )
+    parser.add_argument(
+        "--dim-range",
+        type=dim_range,
+        action="append",
+        default=[],
+        metavar="NAME=MIN:MAX",
+        help=f"narrow or widen one dynamic dim (the service enforces it); defaults: {DIM_RANGES}",
+    )
     args = parser.parse_args(argv)
     ranges = DIM_RANGES | dict(args.dim_range)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -136,8 +157,9 @@ def main(argv: list[str] | None = None) -> None:
             if args.if_stale and is_current(args.out, ckpt):
                 log.info("%s: export in %s is current, skipped", ckpt, args.out)
                 continue
-            manifest = export_checkpoint(ckpt, args.out, fp16=args.fp16, triton_repo=args.triton_repo,
-                                         dim_ranges=ranges)
+            manifest = export_checkpoint(
+                ckpt, args.out, fp16=args.fp16, triton_repo=args.triton_repo, dim_ranges=ranges
+            )
             written.append(f"{Path(args.out) / manifest['preset']} ({len(manifest['files'])} files + manifest.json)")
             log.info("%s -> %s", ckpt, written[-1])
     log.info("wrote %s", ", ".join(written) if written else f"nothing: every export in {args.out} is current")

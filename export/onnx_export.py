@@ -1,4 +1,5 @@
 """Export each graph of a PLAN-S preset to ONNX with the contract's names and dynamic axes."""
+
 from __future__ import annotations
 
 import json
@@ -10,8 +11,20 @@ import torch
 
 from model.calibration import get_calibration, to_json
 from model.contract import (
-    BATCH_DIM, CONTRACT_VERSION, COUPLER_GRAPH, COUPLER_OUTPUTS, DIM_RANGES, DYNAMIC_AXES, META_CALIBRATION,
-    META_COST_SOURCES, META_DIM_RANGES, SCORER_OUTPUTS, SOURCE_GRAPHS, STYLE_GRAPH, STYLE_OUTPUTS, dim_ranges_from_meta,
+    BATCH_DIM,
+    CONTRACT_VERSION,
+    COUPLER_GRAPH,
+    COUPLER_OUTPUTS,
+    DIM_RANGES,
+    DYNAMIC_AXES,
+    META_CALIBRATION,
+    META_COST_SOURCES,
+    META_DIM_RANGES,
+    SCORER_OUTPUTS,
+    SOURCE_GRAPHS,
+    STYLE_GRAPH,
+    STYLE_OUTPUTS,
+    dim_ranges_from_meta,
     dim_ranges_to_meta,
 )
 from model.examples import example_inputs
@@ -35,7 +48,8 @@ def axis_names(name: str) -> dict[int, str]:
 
 
 def dynamic_shapes(
-    inputs: dict[str, torch.Tensor | None], ranges: dict[str, tuple[int, int]] = DIM_RANGES,
+    inputs: dict[str, torch.Tensor | None],
+    ranges: dict[str, tuple[int, int]] = DIM_RANGES,
 ) -> dict[str, dict[int, torch.export.Dim] | None]:
     """torch.export Dims for every present input: one shared Dim object per symbolic name."""
     dims = {n: torch.export.Dim(n, min=lo, max=hi) for n, (lo, hi) in ranges.items()}
@@ -59,7 +73,9 @@ def canonical_dims(proto: onnx.ModelProto) -> None:
         dims = v.type.tensor_type.shape.dim
         for axis, name in axis_names(v.name).items():
             if not dims[axis].dim_param:
-                raise RuntimeError(f"input {v.name!r} axis {axis} ({name}) was exported as fixed size {dims[axis].dim_value}")
+                raise RuntimeError(
+                    f"input {v.name!r} axis {axis} ({name}) was exported as fixed size {dims[axis].dim_value}"
+                )
             rename[dims[axis].dim_param] = name
     for _, shape in _shapes(proto.graph):
         for d in shape.dim:
@@ -68,11 +84,18 @@ def canonical_dims(proto: onnx.ModelProto) -> None:
 
 
 def tool_versions() -> dict[str, str | int]:
-    return {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__, "opset": OPSET}
+    return {
+        "torch": torch.__version__,
+        "onnx": onnx.__version__,
+        "onnxruntime": onnxruntime.__version__,
+        "opset": OPSET,
+    }
 
 
 def preset_metadata(
-    model: PlanS, checkpoint_sha256: str = "", dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
+    model: PlanS,
+    checkpoint_sha256: str = "",
+    dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
 ) -> dict[str, str]:
     """The metadata props every exported file of this preset carries: the service reads its limits and (wote) its
     default lambda per cost source from them; the calibration itself is computed inside the scorer graphs."""
@@ -108,8 +131,15 @@ def export_graph(model: PlanS, graph: str, path: Path, metadata: dict[str, str])
     shapes = dynamic_shapes(inputs, dim_ranges_from_meta(metadata))
     with torch.no_grad():
         program = torch.onnx.export(
-            module, (), kwargs=inputs, dynamic_shapes=shapes, opset_version=OPSET,
-            output_names=list(output_names(graph)), dynamo=True, external_data=False, verbose=False,
+            module,
+            (),
+            kwargs=inputs,
+            dynamic_shapes=shapes,
+            opset_version=OPSET,
+            output_names=list(output_names(graph)),
+            dynamo=True,
+            external_data=False,
+            verbose=False,
         )
     proto = program.model_proto
     canonical_dims(proto)
@@ -120,7 +150,10 @@ def export_graph(model: PlanS, graph: str, path: Path, metadata: dict[str, str])
 
 
 def export_preset(
-    model: PlanS, out_dir: str | Path, checkpoint_sha256: str = "", dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
+    model: PlanS,
+    out_dir: str | Path,
+    checkpoint_sha256: str = "",
+    dim_ranges: dict[str, tuple[int, int]] = DIM_RANGES,
 ) -> dict[str, Path]:
     """Export every graph of `model` to out_dir/<preset>/<graph>.onnx; returns the paths by graph."""
     meta = preset_metadata(model, checkpoint_sha256, dim_ranges)

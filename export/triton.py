@@ -1,4 +1,5 @@
 """An NVIDIA Triton Inference Server model repository for the exported graphs (onnxruntime backend)."""
+
 from __future__ import annotations
 
 import shutil
@@ -25,7 +26,11 @@ def tensor_block(value: onnx.ValueInfoProto) -> str:
     """One input/output entry: dims without the batch axis, -1 for dynamic; a (B,) tensor is dims [1] reshaped to []."""
     t = value.type.tensor_type
     dims = [d.dim_value if d.HasField("dim_value") else -1 for d in t.shape.dim[1:]]
-    lines = [f'    name: "{value.name}"', f"    data_type: {TRITON_DTYPES[t.elem_type]}", f"    dims: [ {', '.join(map(str, dims or [1]))} ]"]
+    lines = [
+        f'    name: "{value.name}"',
+        f"    data_type: {TRITON_DTYPES[t.elem_type]}",
+        f"    dims: [ {', '.join(map(str, dims or [1]))} ]",
+    ]
     if not dims:
         lines.append("    reshape: { shape: [ ] }")
     return "  {\n" + "\n".join(lines) + "\n  }"
@@ -45,7 +50,7 @@ output [
 {outputs}
 ]
 dynamic_batching {{
-  preferred_batch_size: [ {', '.join(map(str, PREFERRED_BATCH_SIZES))} ]
+  preferred_batch_size: [ {", ".join(map(str, PREFERRED_BATCH_SIZES))} ]
   max_queue_delay_microseconds: {MAX_QUEUE_DELAY_US}
 }}
 instance_group [

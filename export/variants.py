@@ -1,4 +1,5 @@
 """Derived graphs of an exported fp32 file: the fp16 variant and the ONNX Runtime-optimised one."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -4,6 +4,7 @@ Relative error of one output = max |ort - torch| / max |torch| over the whole te
 the worst over every case; `best_anchor` is compared wherever torch's top two fused scores are further
 apart than twice the tolerated absolute error (each score may move by that much).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -41,7 +42,11 @@ class Parity:
         return max(self.errors.values(), default=0.0)
 
     def as_dict(self) -> dict:
-        return {"rel_error": self.errors, "best_anchor_compared": self.anchors_compared, "best_anchor_mismatched": self.anchors_mismatched}
+        return {
+            "rel_error": self.errors,
+            "best_anchor_compared": self.anchors_compared,
+            "best_anchor_mismatched": self.anchors_mismatched,
+        }
 
 
 def check_onnx(path: Path) -> None:

@@ -5,6 +5,7 @@ Examples:
   plans
   plans example wote --scene 8 --bev-dtype float16 --out examples/wote.msgpack
   plans example resworld --bev-dtype float16 --out /tmp/resworld.msgpack"""
+
 from __future__ import annotations
 
 import argparse
@@ -17,7 +18,16 @@ from model.checkpoint import load_checkpoint
 from model.cli import HelpFormatter, parse_value
 from model.config import PRESETS, PlanSConfig
 from model.contract import SOURCE_GRAPHS
-from model.examples import JSON, MSGPACK, REQUEST_PARAMETERS, answer, as_sent, example_inputs, request_body, scene_arrays
+from model.examples import (
+    JSON,
+    MSGPACK,
+    REQUEST_PARAMETERS,
+    answer,
+    as_sent,
+    example_inputs,
+    request_body,
+    scene_arrays,
+)
 from model.manifest import sha256_file
 from model.presets import PlanS, preset_for
 
@@ -39,7 +49,7 @@ def summarize(cfg: PlanSConfig, batch: int = 2) -> None:
         with torch.no_grad():
             out = graph(**inputs)
         fields = out._asdict() if hasattr(out, "_asdict") else {"style": out}
-        print(f"  {name:9s} {count_params(graph) / 1e6:.3f} M  {({k: tuple(v.shape) for k, v in fields.items()})}")
+        print(f"  {name:9s} {count_params(graph) / 1e6:.3f} M  { ({k: tuple(v.shape) for k, v in fields.items()}) }")
 
 
 def answer_path(out: Path) -> Path:
@@ -84,13 +94,25 @@ def write_example(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
     body = request_body(arrays, parameters, FORMATS[args.format])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_bytes(body)
-    print(f"wrote {args.out} ({len(body) / 1024:.0f} KiB, {args.format}): held-out {cfg.name} scene {args.scene}, "
-          f"inputs {', '.join(arrays)}")
+    print(
+        f"wrote {args.out} ({len(body) / 1024:.0f} KiB, {args.format}): held-out {cfg.name} scene {args.scene}, "
+        f"inputs {', '.join(arrays)}"
+    )
     if model is not None:
-        request = {"preset": cfg.name, "scene": args.scene, "seed": args.seed, "format": args.format,
-                   "bev_dtype": args.bev_dtype, "parameters": parameters}
-        record = {"request": request, "checkpoint": str(args.answer), "checkpoint_sha256": sha256_file(args.answer),
-                  "outputs": answer(model, arrays, parameters)}
+        request = {
+            "preset": cfg.name,
+            "scene": args.scene,
+            "seed": args.seed,
+            "format": args.format,
+            "bev_dtype": args.bev_dtype,
+            "parameters": parameters,
+        }
+        record = {
+            "request": request,
+            "checkpoint": str(args.answer),
+            "checkpoint_sha256": sha256_file(args.answer),
+            "outputs": answer(model, arrays, parameters),
+        }
         path = answer_path(args.out)
         path.write_text(json.dumps(record) + "\n")
         print(f"wrote {path}: the answer of {args.answer}")
@@ -98,22 +120,43 @@ def write_example(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
 
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(prog="plans", description=__doc__, formatter_class=HelpFormatter)
-    top.add_argument("--preset", choices=sorted(PRESETS), action="append",
-                     help="summarize this preset only (repeatable; default: every preset)")
+    top.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        action="append",
+        help="summarize this preset only (repeatable; default: every preset)",
+    )
     commands = top.add_subparsers(dest="command", title="commands")
-    ex = commands.add_parser("example", help="write the v1 request of a held-out synthetic scene",
-                             description=__doc__, formatter_class=HelpFormatter)
+    ex = commands.add_parser(
+        "example",
+        help="write the v1 request of a held-out synthetic scene",
+        description=__doc__,
+        formatter_class=HelpFormatter,
+    )
     ex.add_argument("preset", choices=sorted(PRESETS), help="the model the request is for")
     ex.add_argument("--out", type=Path, required=True, help="the request file to write")
     ex.add_argument("--scene", type=int, default=0, help="which held-out scene (plans-eval's at --batch-size 1)")
     ex.add_argument("--seed", type=int, default=0, help="plans-eval's --seed of the held-out scenes")
     ex.add_argument("--format", choices=sorted(FORMATS), default="msgpack", help="the body's format")
-    ex.add_argument("--bev-dtype", choices=("float32", "float16"), default="float32",
-                    help="float16 halves the request; the server widens it to float32")
-    ex.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                    help="a request parameter (repeatable), JSON values: lambda=2, 'outputs=[\"best_anchor\"]'")
-    ex.add_argument("--answer", type=Path, metavar="CKPT",
-                    help="also write this checkpoint's answer (torch) beside the request, as <out stem>.answer.json")
+    ex.add_argument(
+        "--bev-dtype",
+        choices=("float32", "float16"),
+        default="float32",
+        help="float16 halves the request; the server widens it to float32",
+    )
+    ex.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a request parameter (repeatable), JSON values: lambda=2, 'outputs=[\"best_anchor\"]'",
+    )
+    ex.add_argument(
+        "--answer",
+        type=Path,
+        metavar="CKPT",
+        help="also write this checkpoint's answer (torch) beside the request, as <out stem>.answer.json",
+    )
     return top
 
 

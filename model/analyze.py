@@ -7,6 +7,7 @@ pairwise win rates with ties excluded; the per-scene oracle (best score per scen
 the baseline, or over all variants when there is only one after it); and the band-switch selector, which runs in
 each difficulty band the pool variant with the best mean there (the paper's "learned on hard scenes, rule
 otherwise"; chosen on the same scenes, so a diagnostic like the oracle). Accepts NAVSIM v1 and v2 CSVs."""
+
 from __future__ import annotations
 
 import argparse
@@ -74,12 +75,23 @@ def analyze(tables: dict[str, dict[str, dict[str, float]]]) -> dict:
     score = {n: np.array([tables[n][t]["score"] for t in tokens]) for n in names}
     cols = challenge_columns(set(base[tokens[0]]))
     n_chal = np.array([sum(base[t][c] < CHALLENGE_THRESHOLD for c in cols) for t in tokens])
-    out: dict = {"variants": names, "baseline": names[0], "scenes": len(tokens), "dropped": {n: len(tables[n]) - len(tokens) for n in names}}
+    out: dict = {
+        "variants": names,
+        "baseline": names[0],
+        "scenes": len(tokens),
+        "dropped": {n: len(tables[n]) - len(tokens) for n in names},
+    }
     out["mean_score"] = {n: float(score[n].mean()) for n in names}
     out["bands"] = []
     for label, lo, hi in BANDS:
         mask = (score[names[0]] >= lo) & (score[names[0]] < hi)
-        out["bands"].append({"band": label, "n": int(mask.sum()), **{n: float(score[n][mask].mean()) if mask.any() else None for n in names}})
+        out["bands"].append(
+            {
+                "band": label,
+                "n": int(mask.sum()),
+                **{n: float(score[n][mask].mean()) if mask.any() else None for n in names},
+            }
+        )
     out["n_chal"] = []
     for k in range(len(cols) + 1):
         mask = n_chal == k
@@ -112,7 +124,12 @@ def _f(v) -> str:
 def markdown(res: dict) -> str:
     """The analysis as markdown tables."""
     names = res["variants"]
-    lines = [f"Scenes joined on token: {res['scenes']} (baseline: {res['baseline']})", "", "| variant | mean score |", "|---|---|"]
+    lines = [
+        f"Scenes joined on token: {res['scenes']} (baseline: {res['baseline']})",
+        "",
+        "| variant | mean score |",
+        "|---|---|",
+    ]
     lines += [f"| {n} | {_f(v)} |" for n, v in res["mean_score"].items()]
     lines += [f"| oracle over {', '.join(res['oracle']['over'])} | {_f(res['oracle']['mean_score'])} |"]
     switch = ", ".join(f"{band}: {n}" for band, n in res["band_switch"]["choice"].items())
@@ -120,7 +137,11 @@ def markdown(res: dict) -> str:
     lines += ["| difficulty band | N | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     lines += [f"| {b['band']} | {b['n']} | " + " | ".join(_f(b[n]) for n in names) + " |" for b in res["bands"]]
     pairs = [k for k in res["n_chal"][0] if k not in ("n_chal", "n")]
-    lines += ["", "| n_chal | N | " + " | ".join(f"win rate {p}" for p in pairs) + " |", "|---|---|" + "---|" * len(pairs)]
+    lines += [
+        "",
+        "| n_chal | N | " + " | ".join(f"win rate {p}" for p in pairs) + " |",
+        "|---|---|" + "---|" * len(pairs),
+    ]
     lines += [f"| {r['n_chal']} | {r['n']} | " + " | ".join(_f(r[p]) for p in pairs) + " |" for r in res["n_chal"]]
     return "\n".join(lines) + "\n"
 
@@ -138,7 +159,9 @@ def figure(res: dict, path: Path) -> None:
     for i, n in enumerate(names):
         vals = [b[n] if b[n] is not None else 0.0 for b in res["bands"]]
         ax1.bar(np.arange(len(res["bands"])) + i * width, vals, width, label=n)
-    ax1.set_xticks(np.arange(len(res["bands"])) + 0.4 - width / 2, [f"{b['band']}\nN={b['n']}" for b in res["bands"]], fontsize=7)
+    ax1.set_xticks(
+        np.arange(len(res["bands"])) + 0.4 - width / 2, [f"{b['band']}\nN={b['n']}" for b in res["bands"]], fontsize=7
+    )
     ax1.set_ylabel("mean PDM score")
     ax1.legend(fontsize=7)
     for p in [k for k in res["n_chal"][0] if k not in ("n_chal", "n")]:
@@ -156,9 +179,14 @@ def figure(res: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="plans-analyze", description=__doc__, formatter_class=HelpFormatter)
-    parser.add_argument("csv", nargs="+", help="per-scene score CSVs, baseline first; NAME=PATH names a variant (default: file stem)")
-    parser.add_argument("--out", type=Path,
-                        help="directory for analysis.json, analysis.md and analysis.png (default: print the tables only)")
+    parser.add_argument(
+        "csv", nargs="+", help="per-scene score CSVs, baseline first; NAME=PATH names a variant (default: file stem)"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help="directory for analysis.json, analysis.md and analysis.png (default: print the tables only)",
+    )
     args = parser.parse_args(argv)
     tables = {}
     try:

@@ -1,6 +1,7 @@
 """The wote anchor vocabulary's builder: k-means over many synthetic expert trajectories (WoTE's recipe on
 navtrain). It samples the world, so it sits above it; the world only loads the result (model.world.host).
 `python -m model.anchors` writes model/data/wote_anchors.npy (A x T x 2, float32)."""
+
 from __future__ import annotations
 
 import argparse

@@ -3,6 +3,7 @@
 (scale and offset on training scenes, lambda on validation scenes), stored in the checkpoint's metadata,
 held by the scorer graphs as buffers (so the exported graphs compute with it) and written into the exported
 graphs' metadata (so the service reads its default lambda there). Identity and lambda = 1 until fitted."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,8 +40,10 @@ def scorers(model: PlanS) -> dict[str, AnchorScorer]:
 
 
 def get_calibration(model: PlanS) -> Calibration:
-    return {name: SourceCalibration(float(g.cost_scale), float(g.cost_offset), g.default_lambda)
-            for name, g in scorers(model).items()}
+    return {
+        name: SourceCalibration(float(g.cost_scale), float(g.cost_offset), g.default_lambda)
+        for name, g in scorers(model).items()
+    }
 
 
 def set_calibration(model: PlanS, calibration: Calibration) -> None:

@@ -3,6 +3,7 @@ calibration of each cost source, plus the same as a JSON file beside them for pe
 
 Schema 2 adds the calibration (model.calibration); a schema-1 checkpoint loads with the identity calibration
 and lambda = 1, which is what it was evaluated with."""
+
 from __future__ import annotations
 
 import json
@@ -43,8 +44,9 @@ def read_metadata(path: str | Path) -> dict[str, str]:
         meta = f.metadata() or {}
     version = meta.get("schema_version")
     if version not in READABLE_SCHEMAS:
-        raise ValueError(f"{path}: checkpoint schema_version {version!r}, this code reads {READABLE_SCHEMAS}; "
-                         "re-train or convert it")
+        raise ValueError(
+            f"{path}: checkpoint schema_version {version!r}, this code reads {READABLE_SCHEMAS}; re-train or convert it"
+        )
     if "config" not in meta:
         raise ValueError(f"{path}: checkpoint metadata has no 'config'")
     return meta

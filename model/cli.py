@@ -1,5 +1,6 @@
 """What the `plans*` command lines share: a --help that shows each option's default, and how a FIELD=VALUE flag
 reads its value. Torch-free, so that `plans-serve` (the service never imports torch) uses it too."""
+
 from __future__ import annotations
 
 import argparse

@@ -1,4 +1,5 @@
 """Preset configurations and the BEV grid frame (ego frame: x forward, y left, metres)."""
+
 from __future__ import annotations
 
 import dataclasses

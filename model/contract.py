@@ -4,6 +4,7 @@
 service and the benchmarks all read these names from here, so they cannot drift apart, and the service
 (which must not import torch) can read them too: keep this module free of torch and numpy.
 """
+
 from __future__ import annotations
 
 import json
@@ -61,8 +62,11 @@ DIM_RANGES: dict[str, tuple[int, int]] = {  # dim name -> (min, max): the export
     "semantic_w": (2, 4096),
 }
 DIM_LABELS = {  # dim name -> words for error messages
-    "batch": "batch size", "anchors": "anchors", "history_len": "history length",
-    "semantic_h": "semantic rows", "semantic_w": "semantic columns",
+    "batch": "batch size",
+    "anchors": "anchors",
+    "history_len": "history length",
+    "semantic_h": "semantic rows",
+    "semantic_w": "semantic columns",
 }
 
 # -- parity between PyTorch and ONNX Runtime (export/verify.py): worst relative error per file variant ------------

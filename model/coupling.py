@@ -1,5 +1,6 @@
 """Attention-level coupling for regression planners: the upstream cost prior and the cost-gated
 deformable refinement, plus a small regression planner head built from them."""
+
 from __future__ import annotations
 
 import math
@@ -86,11 +87,15 @@ class CostGatedDeformableAttention(nn.Module):
         self.value = nn.Linear(cfg.bev_channels, d)  # applied to sampled features: same as projecting the map first
         self.out = nn.Linear(d, d)
         nn.init.zeros_(self.offsets.weight)
-        ring = torch.stack([torch.cos(torch.arange(h * p) * GOLDEN_ANGLE), torch.sin(torch.arange(h * p) * GOLDEN_ANGLE)], -1)
+        ring = torch.stack(
+            [torch.cos(torch.arange(h * p) * GOLDEN_ANGLE), torch.sin(torch.arange(h * p) * GOLDEN_ANGLE)], -1
+        )
         with torch.no_grad():  # start from spread-out points, like Deformable DETR's initial offsets
             self.offsets.bias.copy_(torch.atanh(0.5 * ring).flatten())
 
-    def forward(self, queries: torch.Tensor, ref: torch.Tensor, bev: torch.Tensor, cost_logits: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, queries: torch.Tensor, ref: torch.Tensor, bev: torch.Tensor, cost_logits: torch.Tensor
+    ) -> torch.Tensor:
         cfg = self.cfg
         b, t, d = queries.shape
         h, p, c = cfg.deform_heads, cfg.deform_points, cfg.bev_channels
@@ -116,7 +121,9 @@ class RefinementLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_hidden), nn.GELU(), nn.Linear(cfg.ffn_hidden, d))
         self.delta = nn.Linear(d, 2)
 
-    def forward(self, q: torch.Tensor, ref: torch.Tensor, bev: torch.Tensor, cost_logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, q: torch.Tensor, ref: torch.Tensor, bev: torch.Tensor, cost_logits: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         q = q + self.attn(self.norm1(q), ref, bev, cost_logits)
         q = q + self.ffn(self.norm2(q))
         return q, ref + self.delta(q)
@@ -136,7 +143,12 @@ class RefinementPlanner(nn.Module):
         self.register_buffer("ego_scale", torch.tensor(cfg.ego_scale), persistent=False)
 
     def forward(
-        self, bev: torch.Tensor, cost_logits: torch.Tensor, cost_map: torch.Tensor, queries: torch.Tensor, ego: torch.Tensor
+        self,
+        bev: torch.Tensor,
+        cost_logits: torch.Tensor,
+        cost_map: torch.Tensor,
+        queries: torch.Tensor,
+        ego: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         q = queries + self.ego_embed(ego / self.ego_scale).unsqueeze(1) + self.step_embed  # (B, T, d)
         prior = self.prior(q, cost_map)  # Q', (B, T, d)

@@ -6,6 +6,7 @@ A shard holds N samples as arrays named like the graph inputs (see docs/world.md
   wote:         anchors (N, A, T, 2|3), scores (N, A)
   resworld:     queries (N, T, d)
 The synthetic world (model.world) produces batches with the same names, so training reads either."""
+
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -49,7 +50,9 @@ def check_shard(arrays: dict[str, np.ndarray], cfg: PlanSConfig, name: str) -> i
         got = arrays[key].shape
         ok = len(got) == len(want) + 1 and got[0] == n and all(w is None or w == g for w, g in zip(want, got[1:]))
         if not ok:
-            raise ValueError(f"{name}: {key!r} has shape {got}, expected (N={n}, {', '.join('*' if w is None else str(w) for w in want)})")
+            raise ValueError(
+                f"{name}: {key!r} has shape {got}, expected (N={n}, {', '.join('*' if w is None else str(w) for w in want)})"
+            )
     if arrays["semantic"].dtype != np.uint8:
         raise ValueError(f"{name}: 'semantic' must be uint8 class ids, got {arrays['semantic'].dtype}")
     preset_for(cfg).check_plan_arrays(arrays, name)
@@ -74,7 +77,9 @@ def _to_tensors(arrays: dict[str, np.ndarray], rows: slice) -> dict[str, torch.T
     return out
 
 
-def iter_shards(directory: str | Path, cfg: PlanSConfig, batch_size: int, loop: bool = False) -> Iterator[dict[str, torch.Tensor]]:
+def iter_shards(
+    directory: str | Path, cfg: PlanSConfig, batch_size: int, loop: bool = False
+) -> Iterator[dict[str, torch.Tensor]]:
     """Batches from every *.npz under `directory`, one shard in memory at a time, in name order; `loop` repeats forever."""
     paths = sorted(Path(directory).glob("*.npz"))
     if not paths:

@@ -1,4 +1,5 @@
 """Four-channel semantic cost decoder: Dual AdaFiLM, then a light conv head to logits."""
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -37,7 +38,9 @@ class CostMapDecoder(nn.Module):
 
     def __init__(self, cfg: PlanSConfig) -> None:
         super().__init__()
-        self.film = DualAdaFiLM(channels=cfg.bev_channels, style_dim=cfg.style_dim, ego_dim=EGO_DIM, hidden=cfg.film_hidden)
+        self.film = DualAdaFiLM(
+            channels=cfg.bev_channels, style_dim=cfg.style_dim, ego_dim=EGO_DIM, hidden=cfg.film_hidden
+        )
         self.head = ConvHead(in_ch=cfg.bev_channels, hidden=cfg.decoder_hidden, out_ch=NUM_CHANNELS)
         self.register_buffer("ego_scale", torch.tensor(cfg.ego_scale), persistent=False)
 

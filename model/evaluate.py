@@ -1,6 +1,7 @@
 """`plans-eval`: evaluate a checkpoint on held-out synthetic scenes and write report.json, report.md and figures.
 Every number here is measured in the synthetic world of model.world, not on nuScenes or NAVSIM.
 The work is in model.eval: metrics, loop, figures, report."""
+
 from __future__ import annotations
 
 import argparse
@@ -42,10 +43,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scenes", type=int, default=200, help="held-out scenes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the held-out scenes")
     parser.add_argument("--batch-size", type=int, default=8, help="scenes per batch (part of each scene's seed)")
-    parser.add_argument("--variant", action="append", default=[], metavar="NAME=CKPT",
-                        help="resworld: a coupling ablation, e.g. 'prior only=runs/prior/resworld.safetensors'")
-    parser.add_argument("--grid", type=int, nargs=2, metavar=("H", "W"),
-                        help="evaluate at another grid of the same extent")
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="NAME=CKPT",
+        help="resworld: a coupling ablation, e.g. 'prior only=runs/prior/resworld.safetensors'",
+    )
+    parser.add_argument(
+        "--grid", type=int, nargs=2, metavar=("H", "W"), help="evaluate at another grid of the same extent"
+    )
     args = parser.parse_args(argv)
     grid = {"grid_h": args.grid[0], "grid_w": args.grid[1]} if args.grid else {}
     model = load_checkpoint(checkpoint_file("--checkpoint", args.checkpoint, TRAIN_MODEL), **grid)

@@ -1,6 +1,7 @@
 """Example inputs of the PLAN-S graphs: random, contract-shaped ones for smoke runs, export and tests
 (`example_inputs`), and realistic ones, the request of a held-out synthetic scene in the service's v1 wire
 format (`scene_arrays`, `request_body`: what `plans example` writes)."""
+
 from __future__ import annotations
 
 import base64
@@ -8,7 +9,6 @@ import json
 from typing import Any
 
 import msgpack
-
 import numpy as np
 import torch
 
@@ -55,18 +55,24 @@ def request_body(arrays: dict[str, np.ndarray], parameters: dict[str, Any], fmt:
     inputs = {}
     for name, a in arrays.items():
         data = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
-        inputs[name] = {"dtype": a.dtype.name, "shape": list(a.shape),
-                        "data": data if fmt == MSGPACK else base64.b64encode(data).decode("ascii")}
+        inputs[name] = {
+            "dtype": a.dtype.name,
+            "shape": list(a.shape),
+            "data": data if fmt == MSGPACK else base64.b64encode(data).decode("ascii"),
+        }
     body = {"inputs": inputs, "parameters": parameters}
-    return msgpack.packb(body, use_bin_type=True) if fmt == MSGPACK else json.dumps(body, separators=(",", ":")).encode()
+    return (
+        msgpack.packb(body, use_bin_type=True) if fmt == MSGPACK else json.dumps(body, separators=(",", ":")).encode()
+    )
 
 
 @torch.no_grad()
 def answer(model: PlanS, arrays: dict[str, np.ndarray], parameters: dict[str, Any]) -> dict[str, list]:
     """The torch graphs' answer to a request, as the server computes it (float16 widened, style from history,
     the scorer's default lambda unless the request names one), every output but the cost maps, as lists."""
-    inputs = {name: torch.from_numpy(a.astype(np.float32) if a.dtype.kind == "f" else a.copy())
-              for name, a in arrays.items()}
+    inputs = {
+        name: torch.from_numpy(a.astype(np.float32) if a.dtype.kind == "f" else a.copy()) for name, a in arrays.items()
+    }
     inputs["style"] = model.graphs[STYLE_GRAPH](inputs["history"])
     graph = model.graphs[SOURCE_GRAPHS[model.cfg.name][parameters.get("cost_source", DEFAULT_COST_SOURCE)]]
     if "lam" in graph.input_names:  # a scorer: it holds its calibrated default lambda

@@ -1,4 +1,5 @@
 """Dual AdaFiLM: style modulates channels [0, C/2), ego state modulates [C/2, C)."""
+
 from __future__ import annotations
 
 import torch

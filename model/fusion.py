@@ -1,4 +1,5 @@
 """Reward-level fusion: sample cost logits along anchors, fuse with the native anchor score."""
+
 from __future__ import annotations
 
 import math

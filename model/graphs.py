@@ -1,5 +1,6 @@
 """The graphs the service runs, one module each: the wote scorers (learned, rule, residual), the resworld
 coupler and the style graph. Each `forward` takes exactly the graph's ONNX inputs, in their exported order."""
+
 from __future__ import annotations
 
 import inspect
@@ -72,8 +73,9 @@ class ResidualCost(nn.Module):
         self.cfg = cfg
         self.decoder = CostMapDecoder(cfg)
 
-    def forward(self, bev: torch.Tensor, ego: torch.Tensor, style: torch.Tensor, semantic: torch.Tensor
-                ) -> torch.Tensor:
+    def forward(
+        self, bev: torch.Tensor, ego: torch.Tensor, style: torch.Tensor, semantic: torch.Tensor
+    ) -> torch.Tensor:
         return rule_cost_logits(semantic, self.cfg) + self.decoder(bev, style, ego).cost_logits  # (B, 4, H, W)
 
 
@@ -90,8 +92,9 @@ class AnchorScorer(Graph):
         self.register_buffer("cost_offset", torch.zeros(()), persistent=False)
         self.default_lambda = DEFAULT_LAMBDA  # served when a request names none; not used by forward
 
-    def score(self, logits: torch.Tensor, anchors: torch.Tensor, scores: torch.Tensor, lam: torch.Tensor
-              ) -> ScorerOutput:
+    def score(
+        self, logits: torch.Tensor, anchors: torch.Tensor, scores: torch.Tensor, lam: torch.Tensor
+    ) -> ScorerOutput:
         """logits (B, 4, H, W), anchors (B, A, T, 2|3), scores (B, A), lam (B,) -> the scorer's outputs."""
         c = self.cost_scale * anchor_cost(logits, anchors, self.cfg) + self.cost_offset  # (B, A), calibrated
         fused = fuse_rewards(scores, c, lam)  # (B, A)
@@ -164,8 +167,9 @@ class RegressionCoupler(Graph):
         self.decoder = CostMapDecoder(cfg)
         self.planner = RefinementPlanner(cfg)
 
-    def forward(self, bev: torch.Tensor, ego: torch.Tensor, style: torch.Tensor, queries: torch.Tensor
-                ) -> CouplerOutput:
+    def forward(
+        self, bev: torch.Tensor, ego: torch.Tensor, style: torch.Tensor, queries: torch.Tensor
+    ) -> CouplerOutput:
         logits, cost_map = self.decoder(bev, style, ego)  # (B, 4, H, W) each
         prior, waypoints = self.planner(bev, logits, cost_map, queries, ego)  # (B, T, d), (B, T, 2)
         return CouplerOutput(logits, cost_map, prior, waypoints)

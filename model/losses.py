@@ -1,4 +1,5 @@
 """Training losses: the contract's cost BCE and the two planning losses."""
+
 from __future__ import annotations
 
 import torch

@@ -3,6 +3,7 @@
 Torch-free (stdlib + safetensors' numpy reader): the export writes it, the service verifies a model dir at startup,
 and neither reaches into the other's package for it.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -51,7 +52,9 @@ def write_manifest(preset_dir: Path, manifest: dict[str, Any]) -> Path:
     """Write preset_dir/manifest.json with a `files` entry for every file named in manifest['files']."""
     files = {name: file_entry(preset_dir / name) for name in manifest["files"]}
     path = preset_dir / MANIFEST
-    path.write_text(json.dumps({"manifest_version": MANIFEST_VERSION, **manifest, "files": files}, indent=2, sort_keys=True) + "\n")
+    path.write_text(
+        json.dumps({"manifest_version": MANIFEST_VERSION, **manifest, "files": files}, indent=2, sort_keys=True) + "\n"
+    )
     return path
 
 

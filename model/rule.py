@@ -1,4 +1,5 @@
 """Rule cost: class masks of the host's semantic raster, resampled, smoothed, clipped to logits."""
+
 from __future__ import annotations
 
 import math
@@ -19,12 +20,16 @@ RULE_CLIP = 0.01
 
 def class_masks(semantic: torch.Tensor) -> torch.Tensor:
     """Semantic ids (B, Hs, Ws) -> channel masks (B, 4, Hs, Ws) in {0, 1}: dynamic, offroad, static, drivability."""
-    onehot = (semantic.long().unsqueeze(1) == torch.arange(NUM_CLASSES, device=semantic.device).view(1, -1, 1, 1)).float()
+    onehot = (
+        semantic.long().unsqueeze(1) == torch.arange(NUM_CLASSES, device=semantic.device).view(1, -1, 1, 1)
+    ).float()
 
     def any_of(ids: tuple[int, ...]) -> torch.Tensor:
         return onehot[:, list(ids)].sum(dim=1)  # (B, Hs, Ws)
 
-    return torch.stack([any_of(DYNAMIC_IDS), 1.0 - any_of(ON_ROAD_IDS), any_of(STATIC_IDS), any_of(DRIVABLE_IDS)], dim=1)
+    return torch.stack(
+        [any_of(DYNAMIC_IDS), 1.0 - any_of(ON_ROAD_IDS), any_of(STATIC_IDS), any_of(DRIVABLE_IDS)], dim=1
+    )
 
 
 def gaussian_kernel(sigma: float) -> torch.Tensor:

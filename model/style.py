@@ -1,4 +1,5 @@
 """Driving-style codes: the kinematic score (wote), the GRU encoder (resworld), style dropout."""
+
 from __future__ import annotations
 
 import math

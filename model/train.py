@@ -1,5 +1,6 @@
 """`plans-train`: train the PLAN-S modules of one preset on the synthetic world or on real-host shards.
 The host (BEV encoder, native scores, waypoint queries) is frozen: it only supplies the batches."""
+
 from __future__ import annotations
 
 import argparse
@@ -80,8 +81,12 @@ def train(cfg: PlanSConfig, run: TrainConfig) -> Path:
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
-            row = {"step": step, "loss": total.item(), **{k: v.item() for k, v in losses.items()},
-                   "elapsed_s": time.time() - start}
+            row = {
+                "step": step,
+                "loss": total.item(),
+                **{k: v.item() for k, v in losses.items()},
+                "elapsed_s": time.time() - start,
+            }
             log.write(json.dumps(row) + "\n")
             bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k not in ("step", "elapsed_s")})
             if run.save_every and step % run.save_every == 0 and step < run.steps:
@@ -113,6 +118,7 @@ def preset_config(parser: argparse.ArgumentParser, preset: str, overrides: list[
 
 def preset_defaults(field: str) -> str:
     """Each preset's default of one TrainDefaults field, for --help: `wote 600, resworld 1000`."""
+
     def shown(value: object) -> str:
         if value is None:
             return "its own grid"
@@ -124,36 +130,55 @@ def preset_defaults(field: str) -> str:
 def run_config(args: argparse.Namespace) -> TrainConfig:
     """The run the flags ask for, each flag left out taken from the preset's shipped settings."""
     defaults = Preset.registry[args.preset].train_defaults
-    chosen = {f: getattr(args, f) if getattr(args, f) is not None else getattr(defaults, f)
-              for f in ("steps", "batch_size", "lr", "train_grid")}
+    chosen = {
+        f: getattr(args, f) if getattr(args, f) is not None else getattr(defaults, f)
+        for f in ("steps", "batch_size", "lr", "train_grid")
+    }
     return TrainConfig(
         **chosen | {"train_grid": tuple(chosen["train_grid"]) if chosen["train_grid"] else None},
-        out=args.out, data=args.data, seed=args.seed, workers=args.workers, log_path=args.log,
-        save_every=args.save_every, plan_weight=args.plan_weight,
+        out=args.out,
+        data=args.data,
+        seed=args.seed,
+        workers=args.workers,
+        log_path=args.log,
+        save_every=args.save_every,
+        plan_weight=args.plan_weight,
     )
 
 
 def main(argv: list[str] | None = None) -> None:
     example = "Example (the shipped weights' run): plans-train --preset wote --out runs/wote"
-    parser = argparse.ArgumentParser(prog="plans-train", description=__doc__, epilog=example,
-                                     formatter_class=HelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="plans-train", description=__doc__, epilog=example, formatter_class=HelpFormatter
+    )
     parser.add_argument("--preset", choices=sorted(PRESETS), required=True, help="the preset to train")
     parser.add_argument("--out", type=Path, required=True, help="directory for <preset>.safetensors and .json")
     parser.add_argument("--steps", type=int, help=f"AdamW steps (default: {preset_defaults('steps')})")
     parser.add_argument("--batch-size", type=int, help=f"samples per step (default: {preset_defaults('batch_size')})")
     parser.add_argument("--lr", type=float, help=f"learning rate (default: {preset_defaults('lr')})")
-    parser.add_argument("--train-grid", type=int, nargs=2, metavar=("H", "W"),
-                        help="train on this grid of the same extent, save for the preset's "
-                             f"(default: {preset_defaults('train_grid')})")
+    parser.add_argument(
+        "--train-grid",
+        type=int,
+        nargs=2,
+        metavar=("H", "W"),
+        help=f"train on this grid of the same extent, save for the preset's (default: {preset_defaults('train_grid')})",
+    )
     parser.add_argument("--data", default="synthetic", help="'synthetic' or a directory of .npz shards")
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights and the synthetic batches")
     parser.add_argument("--workers", type=int, default=1, help="data-generating processes for --data synthetic")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="config override, e.g. use_gate=false (repeatable)")
-    parser.add_argument("--plan-weight", type=float, default=1.0,
-                        help="weight of the planning loss against the cost BCE")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch CPU threads (1 avoids spinning threads on a shared machine)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="config override, e.g. use_gate=false (repeatable)",
+    )
+    parser.add_argument(
+        "--plan-weight", type=float, default=1.0, help="weight of the planning loss against the cost BCE"
+    )
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (1 avoids spinning threads on a shared machine)"
+    )
     parser.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps (0: only at the end)")
     parser.add_argument("--log", type=Path, help="JSON-lines training log (default OUT/<preset>_train_log.jsonl)")
     args = parser.parse_args(argv)

@@ -8,13 +8,15 @@ body chunk: a stalled upload ends with 408 and the connection is closed. Health 
 never refused or counted. `HeaderDeadline` does the same for the request line and headers, which uvicorn
 reads before any ASGI code runs. `DecodePool` moves the decoding of large bodies off the event loop.
 """
+
 from __future__ import annotations
 
 import asyncio
 import json
 import re
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from typing import Any, Awaitable, Callable, TypeVar
+from typing import Any, TypeVar
 
 from service.errors import ApiError
 
@@ -45,16 +47,25 @@ class Budget:
         if self.requests >= self.max_requests:
             return f"server: {self.requests} requests in flight, the limit (PLANS_MAX_CONNECTIONS); retry shortly"
         if self.bytes + nbytes > self.max_bytes:
-            return (f"server: {self.bytes} body bytes in flight and this request declares {nbytes}, over "
-                    f"PLANS_MAX_INFLIGHT_BYTES={self.max_bytes}; retry shortly")
+            return (
+                f"server: {self.bytes} body bytes in flight and this request declares {nbytes}, over "
+                f"PLANS_MAX_INFLIGHT_BYTES={self.max_bytes}; retry shortly"
+            )
         return None
 
 
 class Admission:
     """ASGI middleware: admit or refuse each request from its headers, then time-limit its body chunks."""
 
-    def __init__(self, app: ASGIApp, *, budget: Budget, body_timeout_s: float, max_body_bytes: int,
-                 queue_full: Callable[[str], bool]) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        budget: Budget,
+        body_timeout_s: float,
+        max_body_bytes: int,
+        queue_full: Callable[[str], bool],
+    ) -> None:
         self.app, self.budget, self.body_timeout_s = app, budget, body_timeout_s
         self.max_body_bytes, self.queue_full = max_body_bytes, queue_full
 
@@ -128,8 +139,12 @@ class BodyReader:
         self.budget.bytes += extra
         if self.budget.bytes > self.budget.max_bytes:
             self.done = True
-            raise ApiError(503, f"body: {self.budget.bytes} body bytes in flight, over PLANS_MAX_INFLIGHT_BYTES="
-                                f"{self.budget.max_bytes}; retry shortly", {"Retry-After": "1", **CLOSE})
+            raise ApiError(
+                503,
+                f"body: {self.budget.bytes} body bytes in flight, over PLANS_MAX_INFLIGHT_BYTES="
+                f"{self.budget.max_bytes}; retry shortly",
+                {"Retry-After": "1", **CLOSE},
+            )
 
 
 def declared_length(scope: Scope) -> int:

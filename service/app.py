@@ -1,9 +1,10 @@
 """`create_app(settings)`: the FastAPI app, its lifespan (engines loaded once), routers and error handlers."""
+
 from __future__ import annotations
 
 import logging
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import AsyncIterator
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -45,8 +46,13 @@ def create_app(settings: Settings) -> FastAPI:
             await grpc_serving.stop(grpc_server)
             await runtime.stop()
 
-    app = FastAPI(title="plans", summary="PLAN-S style-conditioned BEV cost maps", lifespan=lifespan,
-                  docs_url=None, redoc_url=None)  # served offline by service.openapi instead of from a CDN
+    app = FastAPI(
+        title="plans",
+        summary="PLAN-S style-conditioned BEV cost maps",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+    )  # served offline by service.openapi instead of from a CDN
     app.state.runtime = Runtime(settings)
     app.state.drain = Drain()  # set on SIGTERM by plans-serve: new requests 503 while admitted ones finish
     # Starlette runs the last-added middleware first: FastPath (the lean inference routes) goes in first, so that
@@ -54,8 +60,13 @@ def create_app(settings: Settings) -> FastAPI:
     app.add_middleware(FastPath, runtime=app.state.runtime, routes=LEAN_ROUTES)
     app.add_middleware(DrainGate, drain=app.state.drain)
     budget = Budget(settings.max_connections, settings.max_inflight_bytes)  # added last: outermost, before any body
-    app.add_middleware(Admission, budget=budget, body_timeout_s=settings.body_timeout_s,
-                       max_body_bytes=settings.max_body_bytes, queue_full=app.state.runtime.queue_full)
+    app.add_middleware(
+        Admission,
+        budget=budget,
+        body_timeout_s=settings.body_timeout_s,
+        max_body_bytes=settings.max_body_bytes,
+        queue_full=app.state.runtime.queue_full,
+    )
     routers = [v1.router, v2.router, v2.infer_router, shm.router, render.router, ops.router]
     openapi.install(app, routers, token_set=settings.api_token is not None)
     app.add_exception_handler(ApiError, _api_error)
@@ -81,7 +92,9 @@ async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
 
 
 async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:
-    return JSONResponse({"error": f"{request.url.path}: {exc.detail}"}, status_code=exc.status_code, headers=exc.headers)
+    return JSONResponse(
+        {"error": f"{request.url.path}: {exc.detail}"}, status_code=exc.status_code, headers=exc.headers
+    )
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -4,6 +4,7 @@
 a GPU). SIGTERM drains (service/drain.py): the listening socket closes, every request begun is answered, and
 the exit status is 0.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,8 +66,13 @@ class DrainingServer(uvicorn.Server):
             for server in getattr(self, "servers", []):
                 server.close()  # new connections are refused: clients and load balancers go elsewhere
             self.listening = False
-            log.info("SIGTERM: stopped listening; draining %d connection(s) with a request begun, %d call(s) in the "
-                     "app, at most %g s", busy, self.drain.inflight, self.drain_timeout_s)
+            log.info(
+                "SIGTERM: stopped listening; draining %d connection(s) with a request begun, %d call(s) in the "
+                "app, at most %g s",
+                busy,
+                self.drain.inflight,
+                self.drain_timeout_s,
+            )
         if (busy == 0 and self.drain.inflight == 0) or time.monotonic() >= self.deadline:
             log.info("drained (%d request(s) still in flight): exiting", busy)
             self.should_exit = True
@@ -76,8 +82,16 @@ def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: 
     """One server process: alone, or one worker of `--workers` (its own SO_REUSEPORT socket on the port)."""
     app = create_app(settings)
     protocol = counting_protocol(header_deadline(AutoHTTPProtocol, settings.body_timeout_s))
-    config = uvicorn.Config(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=EXIT_GRACE_S,
-                            http=protocol, loop=LOOP, limit_concurrency=settings.max_connections + PROBE_ROOM)
+    config = uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        log_level=log_level,
+        timeout_graceful_shutdown=EXIT_GRACE_S,
+        http=protocol,
+        loop=LOOP,
+        limit_concurrency=settings.max_connections + PROBE_ROOM,
+    )
     server = DrainingServer(config, app.state.drain, settings.drain_timeout_s, os.getppid() if worker else None)
     server.run(sockets=[workers.reuse_port_socket(host, port)] if worker else None)
     if not server.started:
@@ -86,13 +100,17 @@ def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="plans-serve", description=__doc__, formatter_class=HelpFormatter)
-    parser.add_argument("--host", default="127.0.0.1",
-                        help="address to listen on (HTTP, and gRPC unless told otherwise)")
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (HTTP, and gRPC unless told otherwise)"
+    )
     parser.add_argument("--port", type=int, default=8000, help="HTTP port")
     parser.add_argument("--models", help="comma-separated presets (default: PLANS_MODELS, else wote,resworld)")
     parser.add_argument("--model-dir", help="exported graphs (default: PLANS_MODEL_DIR, else models)")
-    parser.add_argument("--workers", type=int, help="worker processes on the port, each loading every model "
-                        "(default: one per core on CPU, 1 with a GPU)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        help="worker processes on the port, each loading every model (default: one per core on CPU, 1 with a GPU)",
+    )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # one of --workers' processes
     parser.add_argument("--log-level", default="info", help="uvicorn's and the service's log level")
     args = parser.parse_args(argv)
@@ -121,8 +139,14 @@ def main(argv: list[str] | None = None) -> None:
     # the providers are resolved here, once: the workers get what runs, and a skipped one is warned of in one line
     os.environ["PLANS_PROVIDERS"] = ",".join(select_providers(settings.providers or usable_providers()))
     try:
-        status = workers.serve(count, args.host, args.port, args.log_level, settings.drain_timeout_s,
-                               threads_set="PLANS_THREADS" in os.environ)
+        status = workers.serve(
+            count,
+            args.host,
+            args.port,
+            args.log_level,
+            settings.drain_timeout_s,
+            threads_set="PLANS_THREADS" in os.environ,
+        )
     except OSError as exc:  # the port is taken, or the host is not ours
         sys.exit(f"plans-serve: cannot listen on {args.host}:{args.port}: {exc.strerror}")
     sys.exit(status)

@@ -4,6 +4,7 @@ A client on the server's machine can skip the wire: `client.shared_memory(name, 
 registers a POSIX shared-memory region, and its `place(**arrays)` writes arrays there and returns the
 tensor references that `predict` sends instead of the bytes.
 """
+
 from __future__ import annotations
 
 import secrets
@@ -69,11 +70,20 @@ def request_body(kwargs: dict[str, Any]) -> bytes:
     """
     unknown = sorted(set(kwargs) - set(INPUTS) - set(PARAMETER_NAMES))
     if unknown:
-        raise TypeError(f"predict() got an unknown argument {unknown[0]!r}; inputs: {', '.join(INPUTS)}; "
-                        f"parameters: {', '.join(k for k in PARAMETER_NAMES if k != 'lambda')}")
-    params = {PARAMETER_NAMES[k]: (list(v) if k == "outputs" else v) for k, v in kwargs.items() if k in PARAMETER_NAMES and v is not None}
-    inputs = {k: v if isinstance(v, dict) else codec.encode_tensor(wire_array(k, v), codec.MSGPACK)
-              for k, v in kwargs.items() if k in INPUTS}  # a dict is a shared-memory reference from `place`
+        raise TypeError(
+            f"predict() got an unknown argument {unknown[0]!r}; inputs: {', '.join(INPUTS)}; "
+            f"parameters: {', '.join(k for k in PARAMETER_NAMES if k != 'lambda')}"
+        )
+    params = {
+        PARAMETER_NAMES[k]: (list(v) if k == "outputs" else v)
+        for k, v in kwargs.items()
+        if k in PARAMETER_NAMES and v is not None
+    }
+    inputs = {
+        k: v if isinstance(v, dict) else codec.encode_tensor(wire_array(k, v), codec.MSGPACK)
+        for k, v in kwargs.items()
+        if k in INPUTS
+    }  # a dict is a shared-memory reference from `place`
     return msgpack.packb({"inputs": inputs, "parameters": params}, use_bin_type=True)
 
 
@@ -208,7 +218,9 @@ class SharedArrays:
         for key, value in arrays.items():
             arr = np.ascontiguousarray(value, dtype=np.asarray(value).dtype.newbyteorder("<"))
             if offset + arr.nbytes > self.memory.size:
-                raise ValueError(f"{key}: {arr.nbytes} bytes at offset {offset} do not fit the {self.memory.size}-byte region {self.name!r}")
+                raise ValueError(
+                    f"{key}: {arr.nbytes} bytes at offset {offset} do not fit the {self.memory.size}-byte region {self.name!r}"
+                )
             np.frombuffer(self.memory.buf, arr.dtype, arr.size, offset).reshape(arr.shape)[...] = arr
             refs[key] = {"shm": self.name, "offset": offset, "dtype": arr.dtype.name, "shape": list(arr.shape)}
             offset += -(-arr.nbytes // self.ALIGN) * self.ALIGN

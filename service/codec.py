@@ -5,6 +5,7 @@ registered shared-memory region (`{"dtype", "shape", "shm": REGION, "offset": N}
 through its descriptor: service/shm.py). Sizes are checked from the declared header before any array is built. This module has no
 FastAPI in it; the client reuses it.
 """
+
 from __future__ import annotations
 
 import binascii
@@ -76,8 +77,10 @@ class Bounded:
     def _count(self) -> None:
         self.containers += 1
         if self.containers > MAX_CONTAINERS:
-            raise bad_request(f"body: more than {MAX_CONTAINERS} maps or arrays; a request has a few per tensor "
-                              "(in msgpack tensors travel as bin)")
+            raise bad_request(
+                f"body: more than {MAX_CONTAINERS} maps or arrays; a request has a few per tensor "
+                "(in msgpack tensors travel as bin)"
+            )
 
     def map(self, pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
         self._count()
@@ -92,12 +95,21 @@ def load_msgpack(body: bytes | bytearray) -> object:
     """msgpack with every container bounded before it is built: a lying length fails at once, not after N items."""
     hooks = Bounded()
     try:
-        return msgpack.unpackb(body, raw=False, object_pairs_hook=hooks.map, list_hook=hooks.array,
-                               max_map_len=MAX_MAP_ITEMS, max_array_len=MAX_ARRAY_ITEMS, max_ext_len=0)
+        return msgpack.unpackb(
+            body,
+            raw=False,
+            object_pairs_hook=hooks.map,
+            list_hook=hooks.array,
+            max_map_len=MAX_MAP_ITEMS,
+            max_array_len=MAX_ARRAY_ITEMS,
+            max_ext_len=0,
+        )
     except ValueError as exc:
         if "exceeds max_" in str(exc):  # msgpack's message names its own parameter: say what it means here
-            raise bad_request(f"body: a msgpack map over {MAX_MAP_ITEMS} entries or array over {MAX_ARRAY_ITEMS} "
-                              f"items ({exc}); tensors travel as bin, nested lists are for JSON") from None
+            raise bad_request(
+                f"body: a msgpack map over {MAX_MAP_ITEMS} entries or array over {MAX_ARRAY_ITEMS} "
+                f"items ({exc}); tensors travel as bin, nested lists are for JSON"
+            ) from None
         raise
 
 
@@ -117,11 +129,14 @@ def check_json_size(body: bytes | bytearray | memoryview) -> None:
         return
     raw, items = np.frombuffer(body, np.uint8), 0
     for start in range(0, raw.size, JSON_SCAN_BYTES):  # by blocks: the comparisons' temporaries stay small
-        block = raw[start:start + JSON_SCAN_BYTES]
+        block = raw[start : start + JSON_SCAN_BYTES]
         items += int(np.count_nonzero(block == ord(","))) + int(np.count_nonzero(block == ord("[")))
     if items > JSON_MAX_ITEMS:
-        raise ApiError(413, f"body: {items} JSON values and lists, over the {JSON_MAX_ITEMS} one body may hold; "
-                            "send large tensors as base64 (v1), binary data (V2) or msgpack")
+        raise ApiError(
+            413,
+            f"body: {items} JSON values and lists, over the {JSON_MAX_ITEMS} one body may hold; "
+            "send large tensors as base64 (v1), binary data (V2) or msgpack",
+        )
 
 
 def flat_numbers(field: str, values: list, integers: bool = False) -> tuple[list, tuple[int, ...]]:
@@ -170,7 +185,9 @@ def load_body(body: bytes | bytearray, fmt: str) -> dict[str, Any]:
     except ApiError:
         raise
     except Exception as exc:  # msgpack and json raise several types for malformed input
-        raise bad_request(f"body: not valid {'msgpack' if fmt == MSGPACK else 'JSON'} ({type(exc).__name__}: {exc})") from None
+        raise bad_request(
+            f"body: not valid {'msgpack' if fmt == MSGPACK else 'JSON'} ({type(exc).__name__}: {exc})"
+        ) from None
     if not isinstance(obj, dict):
         raise bad_request(f"body: expected a map with 'inputs' and optional 'parameters', got {type(obj).__name__}")
     return obj
@@ -180,8 +197,11 @@ def body_too_large(size: int | None, limit: int) -> ApiError:
     """The 413 for a body past the limit: the setting to raise, by how much, and the cheaper way (float16 bev)."""
     need = f"{size} bytes, " if size is not None else ""
     hint = f"; raise it to at least {size}" if size is not None else ""
-    return ApiError(413, f"body: {need}over max_body_bytes={limit} (PLANS_MAX_BODY_BYTES){hint}, "
-                         "or send bev as float16 (half its bytes)")
+    return ApiError(
+        413,
+        f"body: {need}over max_body_bytes={limit} (PLANS_MAX_BODY_BYTES){hint}, "
+        "or send bev as float16 (half its bytes)",
+    )
 
 
 def request_parts(body: dict[str, Any]) -> tuple[object, object]:
@@ -206,14 +226,21 @@ def checked_nbytes(field: str, dtype: object, shape: object, max_bytes: int) -> 
     if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
         raise bad_request(f"{field}.shape: dimensions must be non-negative integers, got {list(shape)}")
     wire = WIRE_DTYPES[dtype]
-    extent = wire.itemsize * math.prod(max(d, 1) for d in shape)  # Python ints: no overflow; a 0 dim hides no absurd other
+    extent = wire.itemsize * math.prod(
+        max(d, 1) for d in shape
+    )  # Python ints: no overflow; a 0 dim hides no absurd other
     if extent > max_bytes:
-        raise ApiError(413, f"{field}.shape: {list(shape)} {dtype} declares up to {extent} bytes, "
-                            f"over PLANS_MAX_BODY_BYTES={max_bytes}")
+        raise ApiError(
+            413,
+            f"{field}.shape: {list(shape)} {dtype} declares up to {extent} bytes, "
+            f"over PLANS_MAX_BODY_BYTES={max_bytes}",
+        )
     return wire, tuple(shape), wire.itemsize * math.prod(shape)
 
 
-def array_from_buffer(field: str, dtype: np.dtype, shape: tuple[int, ...], nbytes: int, buf: bytes | memoryview) -> np.ndarray:
+def array_from_buffer(
+    field: str, dtype: np.dtype, shape: tuple[int, ...], nbytes: int, buf: bytes | memoryview
+) -> np.ndarray:
     """A read-only array view over `buf` once its length matches the declared header."""
     if len(buf) != nbytes:
         raise bad_request(f"{field}.data: {len(buf)} bytes, but shape {list(shape)} {dtype.name} needs {nbytes}")
@@ -222,8 +249,9 @@ def array_from_buffer(field: str, dtype: np.dtype, shape: tuple[int, ...], nbyte
     return arr
 
 
-def tensor_buffer(field: str, tensor: dict[str, Any], nbytes: int,
-                  shm: Lease | None = None) -> bytes | memoryview | np.ndarray:
+def tensor_buffer(
+    field: str, tensor: dict[str, Any], nbytes: int, shm: Lease | None = None
+) -> bytes | memoryview | np.ndarray:
     """The raw bytes of a tensor: a msgpack bin, base64 text, or `nbytes` at `offset` of region `shm` (copied)."""
     if "shm" in tensor:
         if "data" in tensor:
@@ -254,7 +282,9 @@ def decode_tensor(field: str, tensor: object, max_bytes: int, shm: Lease | None 
     if isinstance(tensor, list):
         return array_from_list(field, tensor, max_bytes)
     if not isinstance(tensor, dict):
-        raise bad_request(f"{field}: expected a tensor map {{dtype, shape, data}} or a nested list, got {type(tensor).__name__}")
+        raise bad_request(
+            f"{field}: expected a tensor map {{dtype, shape, data}} or a nested list, got {type(tensor).__name__}"
+        )
     missing = [k for k in ("dtype", "shape", "shm" if "shm" in tensor else "data") if k not in tensor]
     if missing:
         raise bad_request(f"{field}: tensor map lacks {', '.join(missing)}")

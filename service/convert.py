@@ -1,6 +1,7 @@
 """The per-request array work of the hot path, each done once and without temporaries where numpy has them:
 float16 <-> float32 by an ONNX Runtime Cast (vectorised; numpy's astype converts element by element) and
 the NaN/Inf check by two integer reductions over the float bits (np.isfinite allocates a bool per element)."""
+
 from __future__ import annotations
 
 import threading
@@ -19,13 +20,18 @@ def _cast_session(src: np.dtype, dst: np.dtype) -> ort.InferenceSession:
     """A one-node Cast graph src -> dst on one CPU thread, built on first use."""
     with _lock:
         if (src, dst) not in _sessions:
-            graph = helper.make_graph([helper.make_node("Cast", ["x"], ["y"], to=ONNX_TYPES[dst])], "cast",
-                                      [helper.make_tensor_value_info("x", ONNX_TYPES[src], None)],
-                                      [helper.make_tensor_value_info("y", ONNX_TYPES[dst], None)])
+            graph = helper.make_graph(
+                [helper.make_node("Cast", ["x"], ["y"], to=ONNX_TYPES[dst])],
+                "cast",
+                [helper.make_tensor_value_info("x", ONNX_TYPES[src], None)],
+                [helper.make_tensor_value_info("y", ONNX_TYPES[dst], None)],
+            )
             model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = 1
-            _sessions[src, dst] = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+            _sessions[src, dst] = ort.InferenceSession(
+                model.SerializeToString(), opts, providers=["CPUExecutionProvider"]
+            )
         return _sessions[src, dst]
 
 
@@ -47,6 +53,6 @@ def all_finite(arr: np.ndarray, chunk: int = CHUNK) -> bool:
     pos_inf, neg_inf = np.array(np.inf, flat.dtype).view(signed), np.array(-np.inf, flat.dtype).view(unsigned)
     as_signed, as_unsigned = flat.view(signed), flat.view(unsigned)
     for start in range(0, flat.size, chunk):
-        if as_signed[start:start + chunk].max() >= pos_inf or as_unsigned[start:start + chunk].max() >= neg_inf:
+        if as_signed[start : start + chunk].max() >= pos_inf or as_unsigned[start : start + chunk].max() >= neg_inf:
             return False
     return True

@@ -1,4 +1,5 @@
 """FastAPI dependencies as typed aliases, and the HTTP helpers every router shares."""
+
 from __future__ import annotations
 
 import hmac
@@ -39,17 +40,51 @@ async def require_token(request: Request, runtime: RuntimeDep) -> None:
 
 Authorized = [Depends(require_token)]  # router-level: every inference route checks the token
 
-_TENSOR = {"oneOf": [{"type": "object", "required": ["dtype", "shape", "data"], "properties": {
-    "dtype": {"enum": list(WIRE_DTYPES)}, "shape": {"type": "array", "items": {"type": "integer"}},
-    "data": {"type": "string", "description": "bytes (msgpack bin) or base64 text (JSON)"}}}, {"type": "array"}]}
-_REQUEST = {"type": "object", "required": ["inputs"], "properties": {
-    "inputs": {"type": "object", "additionalProperties": _TENSOR},
-    "parameters": {"type": "object", "properties": {"lambda": {"type": "number"}, "cost_source": {"enum": list(COST_SOURCES)},
-                                                    "outputs": {"type": "array", "items": {"type": "string"}},
-                                                    "output_dtype": {"enum": list(OUTPUT_DTYPES)}}}}}
-V1_BODY = {"requestBody": {"required": True, "content": {"application/msgpack": {"schema": _REQUEST}, "application/json": {"schema": _REQUEST}}}}
-V2_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {"type": "object", "required": ["inputs"]}},
-                                                          "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
+_TENSOR = {
+    "oneOf": [
+        {
+            "type": "object",
+            "required": ["dtype", "shape", "data"],
+            "properties": {
+                "dtype": {"enum": list(WIRE_DTYPES)},
+                "shape": {"type": "array", "items": {"type": "integer"}},
+                "data": {"type": "string", "description": "bytes (msgpack bin) or base64 text (JSON)"},
+            },
+        },
+        {"type": "array"},
+    ]
+}
+_REQUEST = {
+    "type": "object",
+    "required": ["inputs"],
+    "properties": {
+        "inputs": {"type": "object", "additionalProperties": _TENSOR},
+        "parameters": {
+            "type": "object",
+            "properties": {
+                "lambda": {"type": "number"},
+                "cost_source": {"enum": list(COST_SOURCES)},
+                "outputs": {"type": "array", "items": {"type": "string"}},
+                "output_dtype": {"enum": list(OUTPUT_DTYPES)},
+            },
+        },
+    },
+}
+V1_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/msgpack": {"schema": _REQUEST}, "application/json": {"schema": _REQUEST}},
+    }
+}
+V2_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"type": "object", "required": ["inputs"]}},
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
 
 
 async def read_body(request: Request, limit: int) -> bytearray:

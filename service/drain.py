@@ -8,20 +8,23 @@ requests begun before the drain through, answers those begun after it 503 + `Con
 client reconnects to another replica), and answers 503 to a request still running when the drain's deadline
 cancels it. `service.cli` drives the drain; gRPC counts its calls in `Drain.inflight` too.
 """
+
 from __future__ import annotations
 
 import asyncio
 import json
 import math
 import time
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Awaitable, Callable, Iterable
+from typing import Any
 
 LIVE_PATH = "/v2/health/live"  # liveness stays 200 while draining: the process is alive, just leaving
 FIRST_BYTE = "plans.first_byte_s"  # scope key: time.monotonic() when the request's first byte arrived
 REFUSAL = json.dumps({"error": "server: draining for shutdown; retry (another replica will answer)"}).encode()
-CUT = json.dumps({"error": "server: shutting down, and this request did not finish within PLANS_DRAIN_TIMEOUT_S; "
-                           "retry"}).encode()
+CUT = json.dumps(
+    {"error": "server: shutting down, and this request did not finish within PLANS_DRAIN_TIMEOUT_S; retry"}
+).encode()
 
 Scope = dict[str, Any]
 Receive = Callable[[], Awaitable[dict[str, Any]]]
@@ -119,7 +122,11 @@ class DrainGate:
 
 async def refuse(send: Send, body: bytes) -> None:
     """503 with Retry-After, closing the connection so that a keep-alive client reconnects elsewhere."""
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-               (b"retry-after", b"1"), (b"connection", b"close")]
+    headers = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+        (b"retry-after", b"1"),
+        (b"connection", b"close"),
+    ]
     await send({"type": "http.response.start", "status": 503, "headers": headers})
     await send({"type": "http.response.body", "body": body})

@@ -1,4 +1,5 @@
 """One exported graph in an ONNX Runtime session: its signature, metadata, provider and `run`."""
+
 from __future__ import annotations
 
 import contextlib
@@ -7,9 +8,10 @@ import io
 import json
 import logging
 import threading
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -18,11 +20,23 @@ from service.ort_names import CPU, CUDA, DEFAULT_PROVIDERS, OPT_LEVEL_NAMES, TEN
 
 log = logging.getLogger("plans.engine")
 
-ORT_DTYPES = {"tensor(float)": "float32", "tensor(float16)": "float16", "tensor(uint8)": "uint8", "tensor(int64)": "int64"}
-OPT_LEVELS = dict(zip(OPT_LEVEL_NAMES, (
-    ort.GraphOptimizationLevel.ORT_DISABLE_ALL, ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-    ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED, ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-)))
+ORT_DTYPES = {
+    "tensor(float)": "float32",
+    "tensor(float16)": "float16",
+    "tensor(uint8)": "uint8",
+    "tensor(int64)": "int64",
+}
+OPT_LEVELS = dict(
+    zip(
+        OPT_LEVEL_NAMES,
+        (
+            ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+            ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+            ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+            ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+        ),
+    )
+)
 CONV_ALGO_SEARCH = ("EXHAUSTIVE", "HEURISTIC", "DEFAULT")
 WARMUP_DIMS = {"batch": 1, "history_len": 8}  # symbolic dims -> sizes for the warm-up run (+ config sizes)
 
@@ -53,15 +67,24 @@ class ProviderOptions:
 
     def __post_init__(self) -> None:
         if self.cudnn_conv_algo_search not in CONV_ALGO_SEARCH:
-            raise ValueError(f"cudnn_conv_algo_search={self.cudnn_conv_algo_search!r}; expected one of {CONV_ALGO_SEARCH}")
+            raise ValueError(
+                f"cudnn_conv_algo_search={self.cudnn_conv_algo_search!r}; expected one of {CONV_ALGO_SEARCH}"
+            )
 
     def for_provider(self, name: str) -> dict[str, str]:
         """The ONNX Runtime provider-options dict of one provider."""
         if name == CUDA:
-            return {"device_id": str(self.device_id), "cudnn_conv_algo_search": self.cudnn_conv_algo_search,
-                    "enable_cuda_graph": "1" if self.cuda_graph else "0"}
+            return {
+                "device_id": str(self.device_id),
+                "cudnn_conv_algo_search": self.cudnn_conv_algo_search,
+                "enable_cuda_graph": "1" if self.cuda_graph else "0",
+            }
         if name == TENSORRT:
-            cache = {"trt_engine_cache_enable": "True", "trt_engine_cache_path": self.trt_cache_dir} if self.trt_cache_dir else {}
+            cache = (
+                {"trt_engine_cache_enable": "True", "trt_engine_cache_path": self.trt_cache_dir}
+                if self.trt_cache_dir
+                else {}
+            )
             return {"device_id": str(self.device_id), "trt_fp16_enable": "True" if self.trt_fp16 else "False", **cache}
         return {}
 
@@ -74,8 +97,10 @@ def _spec(arg) -> TensorSpec:
 
 # An ONNX graph y = Identity(x), x float[1], opset 13, IR 8: serialized by onnx.helper once (service/ does not
 # build graphs); tests/service/test_providers.py rebuilds it to check these bytes.
-PROBE_GRAPH = (b'\x08\x08:;\n\x10\n\x01x\x12\x01y"\x08Identity\x12\x05probeZ\x0f\n\x01x\x12\n\n\x08\x08\x01\x12\x04'
-               b'\n\x02\x08\x01b\x0f\n\x01y\x12\n\n\x08\x08\x01\x12\x04\n\x02\x08\x01B\x04\n\x00\x10\r')
+PROBE_GRAPH = (
+    b'\x08\x08:;\n\x10\n\x01x\x12\x01y"\x08Identity\x12\x05probeZ\x0f\n\x01x\x12\n\n\x08\x08\x01\x12\x04'
+    b"\n\x02\x08\x01b\x0f\n\x01y\x12\n\n\x08\x08\x01\x12\x04\n\x02\x08\x01B\x04\n\x00\x10\r"
+)
 ORT_WARNING, ORT_FATAL = 2, 4  # ONNX Runtime log severities: its default, and the quietest
 _probe_lock = threading.Lock()
 _warned: set[str] = set()
@@ -115,20 +140,29 @@ def select_providers(requested: Sequence[str]) -> list[str]:
     skipped = [p for p in requested if p not in chosen and p not in _warned]
     if skipped:
         _warned.update(skipped)
-        log.warning("providers asked for but not usable on this machine (no GPU, or its libraries missing): %s; "
-                    "running on %s", ", ".join(skipped), chosen[0])
+        log.warning(
+            "providers asked for but not usable on this machine (no GPU, or its libraries missing): %s; running on %s",
+            ", ".join(skipped),
+            chosen[0],
+        )
     else:
         log.debug("providers: %s", ", ".join(chosen))
     return chosen
 
 
-def open_session(path: Path, opts: ort.SessionOptions, providers: list[str], options: ProviderOptions) -> ort.InferenceSession:
+def open_session(
+    path: Path, opts: ort.SessionOptions, providers: list[str], options: ProviderOptions
+) -> ort.InferenceSession:
     """An InferenceSession, with ModelLoadError naming the file for a missing, truncated or non-ONNX one."""
     if not path.is_file():
         raise ModelLoadError(f"{path}: model file not found")
     try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=providers,
-                                    provider_options=[options.for_provider(p) for p in providers])
+        return ort.InferenceSession(
+            str(path),
+            sess_options=opts,
+            providers=providers,
+            provider_options=[options.for_provider(p) for p in providers],
+        )
     except Exception as e:  # onnxruntime raises InvalidProtobuf, Fail, InvalidGraph, ... without the path
         raise ModelLoadError(f"{path}: not a loadable ONNX model (truncated, corrupt or another format): {e}") from e
 
@@ -136,16 +170,28 @@ def open_session(path: Path, opts: ort.SessionOptions, providers: list[str], opt
 class _Binding:
     """Inputs and outputs of one shape signature bound to fixed buffers on a device (ORT IO binding)."""
 
-    def __init__(self, session: ort.InferenceSession, feeds: dict[str, np.ndarray], outputs: list[str],
-                 shapes: dict[str, tuple[int, ...]], dtypes: dict[str, str], device: str, device_id: int) -> None:
+    def __init__(
+        self,
+        session: ort.InferenceSession,
+        feeds: dict[str, np.ndarray],
+        outputs: list[str],
+        shapes: dict[str, tuple[int, ...]],
+        dtypes: dict[str, str],
+        device: str,
+        device_id: int,
+    ) -> None:
         self.key = self.signature(feeds, outputs)
         self.binding = session.io_binding()
-        self.inputs = {k: ort.OrtValue.ortvalue_from_numpy(np.array(v, order="C"), device, device_id) for k, v in feeds.items()}
+        self.inputs = {
+            k: ort.OrtValue.ortvalue_from_numpy(np.array(v, order="C"), device, device_id) for k, v in feeds.items()
+        }
         for name, value in self.inputs.items():
             self.binding.bind_ortvalue_input(name, value)
         self.outputs = {}
         for name in outputs:
-            self.outputs[name] = ort.OrtValue.ortvalue_from_shape_and_type(shapes[name], np.dtype(dtypes[name]), device, device_id)
+            self.outputs[name] = ort.OrtValue.ortvalue_from_shape_and_type(
+                shapes[name], np.dtype(dtypes[name]), device, device_id
+            )
             self.binding.bind_ortvalue_output(name, self.outputs[name])
 
     @staticmethod
@@ -186,10 +232,19 @@ class Engine:
         self.provider = self.active_providers[0]
         self.fallback = self.provider != self.requested[0]
         if self.fallback:
-            log.warning("%s: asked for %s but ONNX Runtime runs it on %s (GPU libraries missing?)", self.path, self.requested[0], self.provider)
+            log.warning(
+                "%s: asked for %s but ONNX Runtime runs it on %s (GPU libraries missing?)",
+                self.path,
+                self.requested[0],
+                self.provider,
+            )
         self.cuda_graph = options.cuda_graph and self.provider == CUDA
         if options.cuda_graph and not self.cuda_graph:
-            log.warning("%s: CUDA graphs asked for but the provider is %s: run_bound uses plain IO binding", self.path, self.provider)
+            log.warning(
+                "%s: CUDA graphs asked for but the provider is %s: run_bound uses plain IO binding",
+                self.path,
+                self.provider,
+            )
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         self.config = json.loads(self.metadata.get("config", "{}"))
         self.preset = self.metadata.get("preset", "")
@@ -203,10 +258,18 @@ class Engine:
     def describe(self) -> dict[str, Any]:
         """What this engine is and runs on, honestly: the provider in use, and whether it fell back."""
         return {
-            "path": str(self.path), "preset": self.preset, "graph": self.graph, "variant": self.metadata.get("variant", ""),
-            "provider": self.provider, "active_providers": list(self.active_providers),
-            "requested_providers": list(self.requested), "fallback": self.fallback,
-            "cuda_graph": self.cuda_graph, "threads": self.threads, "spin": self.spin, "optimization": self.optimization,
+            "path": str(self.path),
+            "preset": self.preset,
+            "graph": self.graph,
+            "variant": self.metadata.get("variant", ""),
+            "provider": self.provider,
+            "active_providers": list(self.active_providers),
+            "requested_providers": list(self.requested),
+            "fallback": self.fallback,
+            "cuda_graph": self.cuda_graph,
+            "threads": self.threads,
+            "spin": self.spin,
+            "optimization": self.optimization,
             "options": asdict(self.options),
         }
 
@@ -215,7 +278,9 @@ class Engine:
         sizes = {k: int(v) for k, v in self.config.items() if k in ("semantic_h", "semantic_w")}
         dims = WARMUP_DIMS | sizes | {"batch": batch, "anchors": int(self.config.get("num_anchors", 8))}
         return {
-            s.name: np.zeros([d if d is not None else dims.get(n, 1) for d, n in zip(s.shape, s.dim_names)], dtype=s.dtype)
+            s.name: np.zeros(
+                [d if d is not None else dims.get(n, 1) for d, n in zip(s.shape, s.dim_names)], dtype=s.dtype
+            )
             for s in self.inputs.values()
         }
 
@@ -231,7 +296,9 @@ class Engine:
         for spec in self.outputs.values():
             unknown = [n for d, n in zip(spec.shape, spec.dim_names) if d is None and n not in sizes]
             if unknown:
-                raise ValueError(f"output {spec.name!r}: dims {unknown} not fixed by any input; run_bound cannot pre-allocate it")
+                raise ValueError(
+                    f"output {spec.name!r}: dims {unknown} not fixed by any input; run_bound cannot pre-allocate it"
+                )
             shapes[spec.name] = tuple(d if d is not None else sizes[n] for d, n in zip(spec.shape, spec.dim_names))
         return shapes
 
@@ -245,10 +312,19 @@ class Engine:
         key = _Binding.signature(feeds, names)
         if self._bound is None or self._bound.key != key:
             if self._bound is not None and self.cuda_graph:
-                raise ValueError(f"{self.path}: CUDA graph captured for {self._bound.key}, got {key}; use one engine per shape")
+                raise ValueError(
+                    f"{self.path}: CUDA graph captured for {self._bound.key}, got {key}; use one engine per shape"
+                )
             device = "cuda" if self.provider in (CUDA, TENSORRT) else "cpu"
-            self._bound = _Binding(self.session, feeds, names, self.output_shapes(feeds),
-                                   {n: s.dtype for n, s in self.outputs.items()}, device, self.options.device_id)
+            self._bound = _Binding(
+                self.session,
+                feeds,
+                names,
+                self.output_shapes(feeds),
+                {n: s.dtype for n, s in self.outputs.items()},
+                device,
+                self.options.device_id,
+            )
         else:
             self._bound.update(feeds)
         self.session.run_with_iobinding(self._bound.binding)

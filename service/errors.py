@@ -1,4 +1,5 @@
 """The one error type the service raises for a request it will not serve: a 4xx (or 503/504) with a message."""
+
 from __future__ import annotations
 
 

@@ -5,6 +5,7 @@ comes in `Inference-Header-Content-Length`. Responses are built the same way, so
 reads them unchanged. With the system shared-memory extension an input (or a requested output) names a
 registered region, offset and byte size instead of carrying data (`service.shm`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -49,8 +50,11 @@ class ShmRange:
 
     @classmethod
     def parse(cls, field: str, params: dict[str, Any]) -> ShmRange:
-        return cls(params["shared_memory_region"], count(f"{field}.shared_memory_offset", params.get("shared_memory_offset", 0), 0),
-                   count(f"{field}.shared_memory_byte_size", params.get("shared_memory_byte_size"), 0))
+        return cls(
+            params["shared_memory_region"],
+            count(f"{field}.shared_memory_offset", params.get("shared_memory_offset", 0), 0),
+            count(f"{field}.shared_memory_byte_size", params.get("shared_memory_byte_size"), 0),
+        )
 
 
 def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], memoryview]:
@@ -70,7 +74,9 @@ def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], mem
     return header, memoryview(body)[split:]
 
 
-def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: int, shm: Lease | None) -> tuple[str, np.ndarray, int]:
+def _input(
+    index: int, spec: object, tail: memoryview, offset: int, max_bytes: int, shm: Lease | None
+) -> tuple[str, np.ndarray, int]:
     """One input of the header -> (name, array, new offset into the binary tail)."""
     if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
         raise bad_request(f"inputs[{index}]: expected an object with name, shape, datatype")
@@ -83,18 +89,24 @@ def _input(index: int, spec: object, tail: memoryview, offset: int, max_bytes: i
     if not isinstance(params, dict):
         raise bad_request(f"{field}.parameters: expected an object")
     in_shm = "shared_memory_region" in params
-    dtype, shape, nbytes = codec.checked_nbytes(field, V2_TO_NUMPY[datatype], spec.get("shape"), 1 << 62 if in_shm else max_bytes)
+    dtype, shape, nbytes = codec.checked_nbytes(
+        field, V2_TO_NUMPY[datatype], spec.get("shape"), 1 << 62 if in_shm else max_bytes
+    )
     if in_shm:  # read from the region: no bytes in the body
         where = ShmRange.parse(f"{field}.parameters", params)
         if where.byte_size != nbytes:
-            raise bad_request(f"{field}.parameters.shared_memory_byte_size: {where.byte_size} bytes, but shape {list(shape)} {datatype} needs {nbytes}")
+            raise bad_request(
+                f"{field}.parameters.shared_memory_byte_size: {where.byte_size} bytes, but shape {list(shape)} {datatype} needs {nbytes}"
+            )
         view = (shm or Lease(None)).read(f"{field}.parameters.shared_memory_region", where.region, where.offset, nbytes)
         return name, codec.array_from_buffer(field, dtype, shape, nbytes, view), offset
     if "binary_data_size" in params:
         size = params["binary_data_size"]
         if not isinstance(size, int) or isinstance(size, bool) or size < 0 or offset + size > len(tail):
-            raise bad_request(f"{field}.parameters.binary_data_size: {size!r} does not fit the {len(tail) - offset} binary bytes left")
-        return name, codec.array_from_buffer(field, dtype, shape, nbytes, tail[offset:offset + size]), offset + size
+            raise bad_request(
+                f"{field}.parameters.binary_data_size: {size!r} does not fit the {len(tail) - offset} binary bytes left"
+            )
+        return name, codec.array_from_buffer(field, dtype, shape, nbytes, tail[offset : offset + size]), offset + size
     data = spec.get("data")
     if not isinstance(data, list):
         raise bad_request(f"{field}.data: expected a list of numbers or parameters.binary_data_size")
@@ -126,8 +138,9 @@ def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lea
     model_params = {k: v for k, v in parameters.items() if k not in STANDARD}  # the model API refuses unknown ones
     outputs, placed = _outputs(header.get("outputs"), binary_default)
     for name, where in placed.items():  # output regions are checked and leased now, before any inference
-        (shm or Lease(None)).reserve(f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset,
-                                     where.byte_size)
+        (shm or Lease(None)).reserve(
+            f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset, where.byte_size
+        )
     return InferRequest(header.get("id"), arrays, model_params, outputs, binary_default, placed, timeout_s)
 
 
@@ -151,7 +164,9 @@ def _outputs(outputs: object, binary_default: bool) -> tuple[dict[str, bool] | N
     """The requested outputs, each with whether it travels as binary, and those to place in shared memory."""
     if outputs is None:
         return None, {}
-    if not isinstance(outputs, list) or not all(isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs):
+    if not isinstance(outputs, list) or not all(
+        isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs
+    ):
         raise bad_request("outputs: expected a list of objects with a name")
     params = {o["name"]: o.get("parameters") or {} for o in outputs}
     if not all(isinstance(p, dict) for p in params.values()):
@@ -164,14 +179,17 @@ def _place(name: str, arr: np.ndarray, where: ShmRange, shm: Lease | None) -> di
     """Write one output into its region (checked against the requested size); its header parameters."""
     field = f"outputs.{name}.parameters"
     if arr.nbytes > where.byte_size:
-        raise bad_request(f"{field}.shared_memory_byte_size: {where.byte_size} bytes, but the output {list(arr.shape)} {NUMPY_TO_V2[arr.dtype.name]} needs {arr.nbytes}")
+        raise bad_request(
+            f"{field}.shared_memory_byte_size: {where.byte_size} bytes, but the output {list(arr.shape)} {NUMPY_TO_V2[arr.dtype.name]} needs {arr.nbytes}"
+        )
     (shm or Lease(None)).write(f"{field}.shared_memory_region", where.region, where.offset, arr)
     placed = {"shared_memory_region": where.region, "shared_memory_byte_size": arr.nbytes}
     return placed | ({"shared_memory_offset": where.offset} if where.offset else {})
 
 
-def build_infer_response(model: str, request: InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float],
-                         shm: Lease | None = None) -> tuple[bytes, int | None]:
+def build_infer_response(
+    model: str, request: InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float], shm: Lease | None = None
+) -> tuple[bytes, int | None]:
     """The response body and its JSON header length (None when no output is binary); placed outputs written to their regions."""
     binary = request.outputs or {}
     header_outputs, tails = [], []
@@ -195,4 +213,8 @@ def build_infer_response(model: str, request: InferRequest, arrays: dict[str, np
 
 def tensor_metadata(spec: TensorSpec) -> dict[str, Any]:
     """A V2 metadata entry: name, datatype, shape with -1 for dynamic axes."""
-    return {"name": spec.name, "datatype": NUMPY_TO_V2[spec.dtype], "shape": [-1 if d is None else d for d in spec.shape]}
+    return {
+        "name": spec.name,
+        "datatype": NUMPY_TO_V2[spec.dtype],
+        "shape": [-1 if d is None else d for d in spec.shape],
+    }

@@ -5,6 +5,7 @@ supervisor before any worker imports prometheus_client) every worker's `/metrics
 the workers: the counters and histograms from the multiprocess files, the gauges as live sums, the stats from the
 windows each worker shares (service/stats.py).
 """
+
 from __future__ import annotations
 
 import os
@@ -15,6 +16,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, gene
 
 from model.contract import CHANNELS
 from service.stats import SharedWindows, Window
+
 LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 COST_BUCKETS = tuple(i / 10 for i in range(1, 11))  # cost_map is a sigmoid: in [0, 1]
@@ -27,18 +29,54 @@ class Metrics:
     def __init__(self, models: list[str], window_s: float, run_dir: Path | None = None) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
-        self.requests = Counter("plans_request", "Requests answered, by model and HTTP status", ["model", "status"], registry=r)
-        self.inferences = Counter("plans_inference_count", "Samples inferred (a batch of B counts B)", ["model"], registry=r)
+        self.requests = Counter(
+            "plans_request", "Requests answered, by model and HTTP status", ["model", "status"], registry=r
+        )
+        self.inferences = Counter(
+            "plans_inference_count", "Samples inferred (a batch of B counts B)", ["model"], registry=r
+        )
         self.executions = Counter("plans_inference_exec_count", "Engine calls (batches) run", ["model"], registry=r)
-        self.queue = Histogram("plans_queue_duration_seconds", "Time a request waited for its batch", ["model"], buckets=LATENCY_BUCKETS, registry=r)
-        self.compute = Histogram("plans_compute_duration_seconds", "Engine time of the batch a request ran in", ["model"], buckets=LATENCY_BUCKETS, registry=r)
-        self.total = Histogram("plans_request_duration_seconds", "Time from request to response", ["model"], buckets=LATENCY_BUCKETS, registry=r)
-        self.batch = Histogram("plans_batch_size", "Samples per engine call", ["model"], buckets=BATCH_BUCKETS, registry=r)
-        self.inflight = Gauge("plans_inflight_requests", "Requests being served now", ["model"], registry=r,
-                              multiprocess_mode="livesum")
-        self.rate = Gauge("plans_inferences_per_second", "Samples per second over the stats window", ["model"],
-                          registry=r, multiprocess_mode="livesum")
-        self.cost = Histogram("plans_cost_map_mean", "Per-sample mean of each cost_map channel", ["model", "channel"], buckets=COST_BUCKETS, registry=r)
+        self.queue = Histogram(
+            "plans_queue_duration_seconds",
+            "Time a request waited for its batch",
+            ["model"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.compute = Histogram(
+            "plans_compute_duration_seconds",
+            "Engine time of the batch a request ran in",
+            ["model"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.total = Histogram(
+            "plans_request_duration_seconds",
+            "Time from request to response",
+            ["model"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.batch = Histogram(
+            "plans_batch_size", "Samples per engine call", ["model"], buckets=BATCH_BUCKETS, registry=r
+        )
+        self.inflight = Gauge(
+            "plans_inflight_requests", "Requests being served now", ["model"], registry=r, multiprocess_mode="livesum"
+        )
+        self.rate = Gauge(
+            "plans_inferences_per_second",
+            "Samples per second over the stats window",
+            ["model"],
+            registry=r,
+            multiprocess_mode="livesum",
+        )
+        self.cost = Histogram(
+            "plans_cost_map_mean",
+            "Per-sample mean of each cost_map channel",
+            ["model", "channel"],
+            buckets=COST_BUCKETS,
+            registry=r,
+        )
         self.windows = {m: Window(window_s) for m in models}
         self.shared: SharedWindows | None = None
         if run_dir is not None:  # a worker of several: its rate is set as it shares its windows (a function gauge
@@ -72,7 +110,13 @@ class Metrics:
 
     def batch_observer(self, model: str):
         """The batcher's hook for `model`: batch size, counts, per-channel mean cost (worker thread)."""
-        window, batch, inferences, executions, cost = self.windows[model], self.batch.labels(model), self.inferences.labels(model), self.executions.labels(model), self._cost_children[model]
+        window, batch, inferences, executions, cost = (
+            self.windows[model],
+            self.batch.labels(model),
+            self.inferences.labels(model),
+            self.executions.labels(model),
+            self._cost_children[model],
+        )
 
         def observe(samples: int, compute_s: float, answers: list[dict[str, np.ndarray]]) -> None:
             batch.observe(samples)
@@ -87,7 +131,9 @@ class Metrics:
 
         return observe
 
-    def request_done(self, model: str, status: int, total_s: float, queue_s: float | None = None, compute_s: float | None = None) -> None:
+    def request_done(
+        self, model: str, status: int, total_s: float, queue_s: float | None = None, compute_s: float | None = None
+    ) -> None:
         """Count one answered request; latencies only for successful inferences."""
         self.requests.labels(model, str(status)).inc()
         if queue_s is None:

@@ -4,6 +4,7 @@ No FastAPI here. `ModelAPI.setup` loads and warms the graphs; `parse_parameters`
 parameters into a validated `Job`; `service.executor.Executor` (built by setup) runs lists of jobs as one engine
 call on the batcher's inference thread. Which graph serves which cost source is the only per-preset knowledge.
 """
+
 from __future__ import annotations
 
 import logging
@@ -13,8 +14,18 @@ from typing import Any
 import numpy as np
 
 from model.contract import (
-    DEFAULT_COST_SOURCE, DEFAULT_LAMBDA, DEFAULT_OUTPUT_DTYPE, DIM_LABELS, DYNAMIC_AXES, HIDDEN_BY_DEFAULT,
-    OPTIONAL_INPUTS, OUTPUT_DTYPES, PARAMETERS, SOURCE_GRAPHS, STYLE_GRAPH, default_lambda_from_meta,
+    DEFAULT_COST_SOURCE,
+    DEFAULT_LAMBDA,
+    DEFAULT_OUTPUT_DTYPE,
+    DIM_LABELS,
+    DYNAMIC_AXES,
+    HIDDEN_BY_DEFAULT,
+    OPTIONAL_INPUTS,
+    OUTPUT_DTYPES,
+    PARAMETERS,
+    SOURCE_GRAPHS,
+    STYLE_GRAPH,
+    default_lambda_from_meta,
     dim_ranges_from_meta,
 )
 from model.manifest import MANIFEST, verify
@@ -104,13 +115,18 @@ class ModelAPI:
         if (s.model_dir / self.name / MANIFEST).is_file():
             verify(s.model_dir / self.name)  # IntegrityError names a missing, truncated or altered file
         elif not quiet:
-            log.warning("%s: no %s in %s: graph files not checked against their sha256", self.name, MANIFEST,
-                        s.model_dir / self.name)
+            log.warning(
+                "%s: no %s in %s: graph files not checked against their sha256",
+                self.name,
+                MANIFEST,
+                s.model_dir / self.name,
+            )
         for graph in (STYLE_GRAPH, *self.sources.values()):
             path = s.graph_path(self.name, graph)
             if not path.is_file():
-                raise FileNotFoundError(f"{path} is missing: export the {self.name} preset to {s.model_dir} "
-                                        "(make run does)")
+                raise FileNotFoundError(
+                    f"{path} is missing: export the {self.name} preset to {s.model_dir} (make run does)"
+                )
 
     def setup(self) -> None:
         """Check the files against the export's manifest (when there is one), then load and warm every graph."""
@@ -118,12 +134,19 @@ class ModelAPI:
         self.check_files()
         for graph in (STYLE_GRAPH, *self.sources.values()):
             path = s.graph_path(self.name, graph)
-            self.engines[graph] = Engine(path, providers=s.providers or usable_providers(), threads=s.threads,
-                                         spin=s.spin, optimization=s.optimization, warmup=s.warmup)
+            self.engines[graph] = Engine(
+                path,
+                providers=s.providers or usable_providers(),
+                threads=s.threads,
+                spin=s.spin,
+                optimization=s.optimization,
+                warmup=s.warmup,
+            )
         self.dim_limits = dim_limits(self.engines, s)
         if s.validated_lambda:  # opt-in: the contract's default stays 1.0
-            self.default_lambda = {src: default_lambda_from_meta(self.engines[g].metadata, src)
-                                   for src, g in self.sources.items()}
+            self.default_lambda = {
+                src: default_lambda_from_meta(self.engines[g].metadata, src) for src, g in self.sources.items()
+            }
         log.info("%s: graphs %s on %s", self.name, ", ".join(self.engines), self.provider)
 
     @property
@@ -168,8 +191,10 @@ class ModelAPI:
             raise bad_request(f"parameters.outputs: expected a non-empty list of output names, got {outputs!r}")
         unknown = [o for o in outputs if o not in engine.outputs]
         if unknown:
-            raise bad_request(f"parameters.outputs: {unknown[0]!r} is not an output of {self.name}; "
-                              f"expected some of {', '.join(engine.outputs)}")
+            raise bad_request(
+                f"parameters.outputs: {unknown[0]!r} is not an output of {self.name}; "
+                f"expected some of {', '.join(engine.outputs)}"
+            )
         dtype = parameters.get("output_dtype", DEFAULT_OUTPUT_DTYPE)
         if dtype not in OUTPUT_DTYPES:
             raise bad_request(f"parameters.output_dtype: expected one of {', '.join(OUTPUT_DTYPES)}, got {dtype!r}")
@@ -187,8 +212,10 @@ class ModelAPI:
             raise bad_request("inputs.style: missing; send style or history (the style graph computes it)")
         missing = [n for n in specs if n not in arrays and n not in OPTIONAL_INPUTS and n != "lam"]
         if missing:
-            raise bad_request(f"inputs.{missing[0]}: missing; {self.name} with cost_source={params.cost_source} "
-                              f"needs {self._needs(specs)}")
+            raise bad_request(
+                f"inputs.{missing[0]}: missing; {self.name} with cost_source={params.cost_source} "
+                f"needs {self._needs(specs)}"
+            )
         feeds = {n: self._checked(n, arrays[n], specs[n]) for n in specs if n in arrays}
         history = None
         if "style" in specs and "style" not in feeds:
@@ -243,8 +270,9 @@ class ModelAPI:
         if arr.dtype == np.float64 and want.kind == "u":
             info = np.iinfo(want)
             if arr.size and (np.any(arr != np.round(arr)) or arr.min() < info.min or arr.max() > info.max):
-                raise unprocessable(f"{field_}: nested list must hold integers in [{info.min}, {info.max}] "
-                                    f"for {want.name}")
+                raise unprocessable(
+                    f"{field_}: nested list must hold integers in [{info.min}, {info.max}] for {want.name}"
+                )
             return arr.astype(want)
         also = " (or float16)" if spec.name == "bev" else ""
         raise unprocessable(f"{field_}.dtype: expected {spec.dtype}{also}, got {arr.dtype.name}")
@@ -259,6 +287,7 @@ class ModelAPI:
             if b != batch:
                 raise unprocessable(f"inputs.{name}: batch {b} disagrees with {next(iter(sizes))}'s batch {batch}")
         if "scores" in feeds and feeds["scores"].shape[1] != feeds["anchors"].shape[1]:
-            raise unprocessable(f"inputs.scores: {feeds['scores'].shape[1]} anchors, "
-                                f"but inputs.anchors has {feeds['anchors'].shape[1]}")
+            raise unprocessable(
+                f"inputs.scores: {feeds['scores'].shape[1]} anchors, but inputs.anchors has {feeds['anchors'].shape[1]}"
+            )
         return batch

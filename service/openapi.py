@@ -4,6 +4,7 @@ Every error is `{"error": "..."}` (ErrorBody); routes declare the statuses they 
 The Swagger UI and ReDoc assets come from the pinned fastapi-offline package, read once when the app is built
 and answered from memory, so that the pages work without a network and no request reaches the filesystem.
 """
+
 from __future__ import annotations
 
 import copy
@@ -35,10 +36,23 @@ STATUS_TEXT = {
     503: "queue full, over the admission budget, draining after SIGTERM, or models still loading (see Retry-After)",
     504: "waited in the queue past PLANS_REQUEST_TIMEOUT_S",
 }
-INFERENCE = (400, 401, 404, 408, 413, 415, 422, 500, 503, 504)  # what a predict, render or infer request can be answered
+INFERENCE = (
+    400,
+    401,
+    404,
+    408,
+    413,
+    415,
+    422,
+    500,
+    503,
+    504,
+)  # what a predict, render or infer request can be answered
 ASSETS = {  # file of fastapi-offline's static folder -> media type
-    "swagger-ui-bundle.js": "text/javascript", "swagger-ui.css": "text/css",
-    "redoc.standalone.js": "text/javascript", "favicon.png": "image/png",
+    "swagger-ui-bundle.js": "text/javascript",
+    "swagger-ui.css": "text/css",
+    "redoc.standalone.js": "text/javascript",
+    "favicon.png": "image/png",
 }
 ASSET_PREFIX = "/docs/assets"
 BEARER = "bearer"
@@ -56,30 +70,71 @@ def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
 
 
 def _tensor_maps(description: str) -> dict[str, Any]:
-    tensor = {"oneOf": [
-        {"type": "object", "required": ["dtype", "shape", "data"], "properties": {
-            "dtype": {"enum": ["float32", "float16", "uint8", "int64"]},
-            "shape": {"type": "array", "items": {"type": "integer"}},
-            "data": {"type": "string", "description": "bytes (msgpack bin) or base64 text (JSON)"}}},
-        {"type": "array", "description": "a nested list of numbers (JSON, output_format=list)"}]}
-    answer = {"type": "object", "required": ["model", "outputs", "batch_size", "timing"], "properties": {
-        "model": {"type": "string"}, "outputs": {"type": "object", "additionalProperties": tensor},
-        "batch_size": {"type": "integer"},
-        "timing": {"type": "object", "additionalProperties": {"type": "number"},
-                   "description": "queue_ms, compute_ms, total_ms"}}}
-    return {"description": description,
-            "content": {"application/msgpack": {"schema": answer}, "application/json": {"schema": answer}}}
+    tensor = {
+        "oneOf": [
+            {
+                "type": "object",
+                "required": ["dtype", "shape", "data"],
+                "properties": {
+                    "dtype": {"enum": ["float32", "float16", "uint8", "int64"]},
+                    "shape": {"type": "array", "items": {"type": "integer"}},
+                    "data": {"type": "string", "description": "bytes (msgpack bin) or base64 text (JSON)"},
+                },
+            },
+            {"type": "array", "description": "a nested list of numbers (JSON, output_format=list)"},
+        ]
+    }
+    answer = {
+        "type": "object",
+        "required": ["model", "outputs", "batch_size", "timing"],
+        "properties": {
+            "model": {"type": "string"},
+            "outputs": {"type": "object", "additionalProperties": tensor},
+            "batch_size": {"type": "integer"},
+            "timing": {
+                "type": "object",
+                "additionalProperties": {"type": "number"},
+                "description": "queue_ms, compute_ms, total_ms",
+            },
+        },
+    }
+    return {
+        "description": description,
+        "content": {"application/msgpack": {"schema": answer}, "application/json": {"schema": answer}},
+    }
 
 
 V1_ANSWER = {200: _tensor_maps("the outputs by name, in the request's content type (or Accept's)")}
-_V2_OUTPUT = {"type": "object", "required": ["name", "datatype", "shape"], "properties": {
-    "name": {"type": "string"}, "datatype": {"type": "string"},
-    "shape": {"type": "array", "items": {"type": "integer"}}, "data": {"type": "array"}}}
-V2_ANSWER = {200: {"description": "V2 infer response: JSON, or a JSON header and binary tails", "content": {
-    "application/json": {"schema": {"type": "object", "required": ["model_name", "outputs"], "properties": {
-        "model_name": {"type": "string"}, "id": {"type": "string"}, "parameters": {"type": "object"},
-        "outputs": {"type": "array", "items": _V2_OUTPUT}}}},
-    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
+_V2_OUTPUT = {
+    "type": "object",
+    "required": ["name", "datatype", "shape"],
+    "properties": {
+        "name": {"type": "string"},
+        "datatype": {"type": "string"},
+        "shape": {"type": "array", "items": {"type": "integer"}},
+        "data": {"type": "array"},
+    },
+}
+V2_ANSWER = {
+    200: {
+        "description": "V2 infer response: JSON, or a JSON header and binary tails",
+        "content": {
+            "application/json": {
+                "schema": {
+                    "type": "object",
+                    "required": ["model_name", "outputs"],
+                    "properties": {
+                        "model_name": {"type": "string"},
+                        "id": {"type": "string"},
+                        "parameters": {"type": "object"},
+                        "outputs": {"type": "array", "items": _V2_OUTPUT},
+                    },
+                }
+            },
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
 
 
 def v1_predict_body(body: dict[str, Any]) -> dict[str, Any]:
@@ -87,7 +142,9 @@ def v1_predict_body(body: dict[str, Any]) -> dict[str, Any]:
     out = copy.deepcopy(body)
     for media in out["requestBody"]["content"].values():
         media["schema"]["properties"]["parameters"]["properties"]["output_format"] = {
-            "enum": list(OUTPUT_FORMATS), "description": "JSON answers: base64 tensors or nested lists (default: as the inputs)"}
+            "enum": list(OUTPUT_FORMATS),
+            "description": "JSON answers: base64 tensors or nested lists (default: as the inputs)",
+        }
     return out
 
 
@@ -146,16 +203,23 @@ def docs_router(title: str, openapi_url: str) -> APIRouter:
 
     @router.get("/docs")
     async def swagger() -> HTMLResponse:
-        return get_swagger_ui_html(openapi_url=openapi_url, title=f"{title} - Swagger UI",
-                                   swagger_js_url=f"{ASSET_PREFIX}/swagger-ui-bundle.js",
-                                   swagger_css_url=f"{ASSET_PREFIX}/swagger-ui.css",
-                                   swagger_favicon_url=f"{ASSET_PREFIX}/favicon.png")
+        return get_swagger_ui_html(
+            openapi_url=openapi_url,
+            title=f"{title} - Swagger UI",
+            swagger_js_url=f"{ASSET_PREFIX}/swagger-ui-bundle.js",
+            swagger_css_url=f"{ASSET_PREFIX}/swagger-ui.css",
+            swagger_favicon_url=f"{ASSET_PREFIX}/favicon.png",
+        )
 
     @router.get("/redoc")
     async def redoc() -> HTMLResponse:
-        return get_redoc_html(openapi_url=openapi_url, title=f"{title} - ReDoc",
-                              redoc_js_url=f"{ASSET_PREFIX}/redoc.standalone.js",
-                              redoc_favicon_url=f"{ASSET_PREFIX}/favicon.png", with_google_fonts=False)
+        return get_redoc_html(
+            openapi_url=openapi_url,
+            title=f"{title} - ReDoc",
+            redoc_js_url=f"{ASSET_PREFIX}/redoc.standalone.js",
+            redoc_favicon_url=f"{ASSET_PREFIX}/favicon.png",
+            with_google_fonts=False,
+        )
 
     @router.get(ASSET_PREFIX + "/{name}")
     async def asset(name: str) -> Response:

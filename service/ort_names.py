@@ -3,6 +3,7 @@
 Settings validate names only; whether a provider can really run here is the engine's question, asked when it
 starts (`service.engine.select_providers`), so that parsing settings never loads onnxruntime or a GPU library.
 """
+
 from __future__ import annotations
 
 TENSORRT, CUDA, CPU = "TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"

@@ -3,6 +3,7 @@ matplotlib). Each panel has metre axes in the ego frame (x forward up, y left to
 and the ego box; the chosen anchor is white, the native best cyan, the others coloured by fused score; a red
 mark on the grid's edge shows where a trajectory leaves the grid.
 """
+
 from __future__ import annotations
 
 import io
@@ -34,7 +35,7 @@ STOPS = {
 
 @cache
 def _table(name: str) -> np.ndarray:
-    stops = np.array([[int(h[i:i + 2], 16) for i in (0, 2, 4)] for h in STOPS[name]], np.float64)
+    stops = np.array([[int(h[i : i + 2], 16) for i in (0, 2, 4)] for h in STOPS[name]], np.float64)
     at = np.linspace(0.0, 1.0, len(stops))
     grid = np.linspace(0.0, 1.0, 256)
     return np.stack([np.interp(grid, at, stops[:, c]) for c in range(3)], -1).round().astype(np.uint8)
@@ -116,8 +117,9 @@ def draw_map(img: Image.Image, scene: Scene) -> None:
             draw.line([tuple(p) for p in pixels[n]], fill=colour, width=3)
 
 
-def draw_axes(draw: ImageDraw.ImageDraw, origin: tuple[int, int], size: tuple[int, int], cfg: dict[str, Any],
-              scale: int) -> None:
+def draw_axes(
+    draw: ImageDraw.ImageDraw, origin: tuple[int, int], size: tuple[int, int], cfg: dict[str, Any], scale: int
+) -> None:
     """Metre ticks: x (forward) on the left edge, y (left) under the bottom edge; then the axis titles."""
     ox, oy = origin
     small = font(FONT_PX)
@@ -153,8 +155,13 @@ def channel_cell(channel: np.ndarray, name: str, scene: Scene) -> Image.Image:
     cell = Image.new("RGB", size, BACKGROUND)
     cell.paste(img, (MARGIN_LEFT, MARGIN_TOP))
     draw = ImageDraw.Draw(cell)
-    draw.text((MARGIN_LEFT + w // 2, MARGIN_TOP // 2), f"{name}  (mean {float(channel.mean()):.2f})",
-              fill=TEXT, font=font(TITLE_PX), anchor="mm")
+    draw.text(
+        (MARGIN_LEFT + w // 2, MARGIN_TOP // 2),
+        f"{name}  (mean {float(channel.mean()):.2f})",
+        fill=TEXT,
+        font=font(TITLE_PX),
+        anchor="mm",
+    )
     draw_axes(draw, (MARGIN_LEFT, MARGIN_TOP), (w, h), scene.cfg, scene.scale)
     draw_bar(draw, MARGIN_LEFT + w + BAR_GAP, MARGIN_TOP, h)
     for point in scene.exits:
@@ -177,8 +184,13 @@ def legend(width: int, scene: Scene, scores: np.ndarray | None) -> Image.Image:
             lines.append((f"cyan: native best anchor #{scene.native}, highest input score", NATIVE))
         lines.append((f"others by fused score, {scores.min():.3g} (dark) to {scores.max():.3g} (yellow)", TEXT))
     if scene.exits:
-        lines.append((f"red x on the grid's edge: {len(scene.exits)} of {len(scene.trajectories)} trajectories "
-                      "leave the grid there (drawn up to the edge)", EXIT))
+        lines.append(
+            (
+                f"red x on the grid's edge: {len(scene.exits)} of {len(scene.trajectories)} trajectories "
+                "leave the grid there (drawn up to the edge)",
+                EXIT,
+            )
+        )
     img = Image.new("RGB", (width, LEGEND_LINE * len(lines) + 10), BACKGROUND)
     draw = ImageDraw.Draw(img)
     for i, (text, colour) in enumerate(lines):
@@ -186,8 +198,14 @@ def legend(width: int, scene: Scene, scores: np.ndarray | None) -> Image.Image:
     return img
 
 
-def render_png(cost_map: np.ndarray, trajectories: np.ndarray, scores: np.ndarray | None, best: int,
-               cfg: dict[str, Any], native: int | None = None) -> bytes:
+def render_png(
+    cost_map: np.ndarray,
+    trajectories: np.ndarray,
+    scores: np.ndarray | None,
+    best: int,
+    cfg: dict[str, Any],
+    native: int | None = None,
+) -> bytes:
     """cost_map (4, H, W), trajectories (N, T, 2) metres, fused scores (N,) or None, the chosen index and the
     native best (or None) -> PNG bytes: 2x2 channel panels and a legend."""
     h, w = cost_map.shape[1:]

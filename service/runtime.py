@@ -1,12 +1,13 @@
 """What the app holds while it runs: settings, per-model API and batcher, metrics, readiness."""
+
 from __future__ import annotations
 
 import asyncio
 import logging
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
-from typing import Iterator
 
 import numpy as np
 
@@ -43,8 +44,11 @@ class Outcome:
 
     def timing(self) -> dict[str, float]:
         """The response's `timing` map, in milliseconds."""
-        return {"queue_ms": round((self.queue_s or 0.0) * 1e3, 3),
-                "compute_ms": round((self.compute_s or 0.0) * 1e3, 3), "total_ms": round(self.total_s * 1e3, 3)}
+        return {
+            "queue_ms": round((self.queue_s or 0.0) * 1e3, 3),
+            "compute_ms": round((self.compute_s or 0.0) * 1e3, 3),
+            "total_ms": round(self.total_s * 1e3, 3),
+        }
 
     def server_timing(self) -> str:
         t = self.timing()
@@ -73,9 +77,15 @@ class Runtime:
             self.models[name] = Served(api, batcher)
         self.ready = True
         s = self.settings
-        log.info("ready: models %s, provider %s, threads %s, spinning %s, max_batch_size %d, max_queue_delay_ms %g",
-                 ", ".join(self.models), self.provider, s.threads or "auto", s.spin, s.max_batch_size,
-                 s.max_queue_delay_ms)
+        log.info(
+            "ready: models %s, provider %s, threads %s, spinning %s, max_batch_size %d, max_queue_delay_ms %g",
+            ", ".join(self.models),
+            self.provider,
+            s.threads or "auto",
+            s.spin,
+            s.max_batch_size,
+            s.max_queue_delay_ms,
+        )
 
     async def stop(self) -> None:
         self.ready = False
@@ -105,9 +115,16 @@ class Runtime:
             raise overloaded(f"model: {model} is still loading")
         return self.models[model]
 
-    async def infer(self, served: Served, arrays: dict[str, np.ndarray], parameters: object, outcome: Outcome,
-                    hold: Hold | None = None, outputs: tuple[str, ...] | None = None,
-                    timeout_s: float | None = None) -> Answer:
+    async def infer(
+        self,
+        served: Served,
+        arrays: dict[str, np.ndarray],
+        parameters: object,
+        outcome: Outcome,
+        hold: Hold | None = None,
+        outputs: tuple[str, ...] | None = None,
+        timeout_s: float | None = None,
+    ) -> Answer:
         """Decode, queue, answer: the one pipeline step every inference route shares. The answer carries the
         request's parameters; `hold` (the request's shared-memory lease) lasts while a batch still reads the job;
         `timeout_s` is the request's own deadline."""

@@ -1,4 +1,5 @@
 """Every knob of the service in one pydantic-settings class (environment variables `PLANS_*`)."""
+
 from __future__ import annotations
 
 import json
@@ -20,49 +21,88 @@ SHM_PREFIX = re.compile(r"/[A-Za-z0-9_][A-Za-z0-9_.-]*")  # the start of a key: 
 class Settings(BaseSettings):
     """Service settings; an invalid value stops startup with a message saying what to fix."""
 
-    model_config = SettingsConfigDict(env_prefix="PLANS_", extra="forbid", hide_input_in_errors=True)  # never echo a token
+    model_config = SettingsConfigDict(
+        env_prefix="PLANS_", extra="forbid", hide_input_in_errors=True
+    )  # never echo a token
 
     model_dir: Path = Field(Path("models"), description="exported graphs: MODEL_DIR/<preset>/<graph>.onnx")
     models: CommaList = Field(list(PRESET_NAMES), description="presets to serve")
-    providers: CommaList = Field([], description="ONNX Runtime execution providers, in order (empty, the default: "
-                                 "those of TensorRT, CUDA, CPU that this machine can run, probed when the engines start)")
+    providers: CommaList = Field(
+        [],
+        description="ONNX Runtime execution providers, in order (empty, the default: "
+        "those of TensorRT, CUDA, CPU that this machine can run, probed when the engines start)",
+    )
     threads: int = Field(0, ge=0, description="intra-op threads per session; 0 lets ONNX Runtime choose")
-    spin: bool = Field(False, description="let ONNX Runtime's intra-op threads spin while waiting for work "
-                       "(faster alone, slower under load on a few cores: docs/bench.md)")
+    spin: bool = Field(
+        False,
+        description="let ONNX Runtime's intra-op threads spin while waiting for work "
+        "(faster alone, slower under load on a few cores: docs/bench.md)",
+    )
     optimization: str = Field("all", description="ONNX Runtime graph optimization level")
     warmup: bool = Field(True, description="run each graph once before reporting ready")
-    max_batch_size: int = Field(32, ge=1, le=DIM_RANGES["batch"][1],
-                                description="samples per engine call (and per request)")
-    max_queue_delay_ms: float = Field(0.0, ge=0.0, le=1000.0, description="longest wait for a batch to fill; 0: take what queued while the engine was busy")
+    max_batch_size: int = Field(
+        32, ge=1, le=DIM_RANGES["batch"][1], description="samples per engine call (and per request)"
+    )
+    max_queue_delay_ms: float = Field(
+        0.0,
+        ge=0.0,
+        le=1000.0,
+        description="longest wait for a batch to fill; 0: take what queued while the engine was busy",
+    )
     queue_limit: int = Field(256, ge=1, description="requests waiting per model before 503")
     request_timeout_s: float = Field(10.0, gt=0.0, description="a request waiting longer gets 504")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="largest request body (413 above)")
-    max_inflight_bytes: int | None = Field(None, ge=1024, description="request body bytes admitted at once (declared "
-                                           "Content-Length; chunked bodies as they arrive): 503 past it, nothing "
-                                           "read; unset: 4 x max_body_bytes")
+    max_inflight_bytes: int | None = Field(
+        None,
+        ge=1024,
+        description="request body bytes admitted at once (declared "
+        "Content-Length; chunked bodies as they arrive): 503 past it, nothing "
+        "read; unset: 4 x max_body_bytes",
+    )
     max_connections: int = Field(512, ge=1, description="requests in flight at once, probes excepted: 503 past it")
-    body_timeout_s: float = Field(30.0, gt=0.0, le=3600.0, description="longest wait for a request's headers and "
-                                  "for each chunk of its body: 408 and the connection closed past it")
+    body_timeout_s: float = Field(
+        30.0,
+        gt=0.0,
+        le=3600.0,
+        description="longest wait for a request's headers and "
+        "for each chunk of its body: 408 and the connection closed past it",
+    )
     decode_offload_bytes: int = Field(1 << 20, ge=0, description="bodies this large decode in a worker thread")
     decode_threads: int = Field(2, ge=1, le=64, description="large bodies decoded at once")
     max_anchors: int | None = Field(None, ge=1, description="largest A per request; unset: the graphs' exported range")
-    max_history: int | None = Field(None, ge=2, description="largest history length L; unset: the graphs' exported range")
-    validated_lambda: bool = Field(False, description="a request that names no lambda gets its cost source's "
-                                   "lambda validated with the weights; off: the contract's 1.0")
+    max_history: int | None = Field(
+        None, ge=2, description="largest history length L; unset: the graphs' exported range"
+    )
+    validated_lambda: bool = Field(
+        False,
+        description="a request that names no lambda gets its cost source's "
+        "lambda validated with the weights; off: the contract's 1.0",
+    )
     api_token: SecretStr | None = Field(None, description="bearer token required on inference routes when set")
     stats_window_s: float = Field(60.0, gt=0.0, description="sliding window of /v1/stats")
-    shared_memory: bool = Field(False, description="serve the V2 system shared-memory extension (regions under /dev/shm) to colocated clients")
-    drain_timeout_s: float = Field(15.0, gt=0.0, le=3600.0, description="after SIGTERM: longest wait for admitted requests before exit")
-    grpc_port: int = Field(8001, ge=0, le=65535, description="the Open Inference Protocol over gRPC (Triton's port); 0 turns it off")
+    shared_memory: bool = Field(
+        False, description="serve the V2 system shared-memory extension (regions under /dev/shm) to colocated clients"
+    )
+    drain_timeout_s: float = Field(
+        15.0, gt=0.0, le=3600.0, description="after SIGTERM: longest wait for admitted requests before exit"
+    )
+    grpc_port: int = Field(
+        8001, ge=0, le=65535, description="the Open Inference Protocol over gRPC (Triton's port); 0 turns it off"
+    )
     grpc_host: str = Field("127.0.0.1", description="the gRPC listen address (plans-serve sets it to its --host)")
     shm_key_prefix: str = Field("/plans_", description="only shared-memory keys that start so can be registered")
-    shm_allowed_uids: IntList = Field([], description="users besides the server's own whose objects can be "
-                                      "registered as shared-memory regions")
-    shm_token: SecretStr | None = Field(None, description="when set, the shared-memory routes also need it in the "
-                                        "Plans-Shm-Token header")
+    shm_allowed_uids: IntList = Field(
+        [], description="users besides the server's own whose objects can be registered as shared-memory regions"
+    )
+    shm_token: SecretStr | None = Field(
+        None, description="when set, the shared-memory routes also need it in the Plans-Shm-Token header"
+    )
     workers: int = Field(1, ge=1, description="worker processes serving the port (plans-serve --workers sets it)")
-    run_dir: Path | None = Field(None, description="the private directory the workers of one plans-serve share "
-                                 "(metrics, stats, shared-memory table); plans-serve sets it")
+    run_dir: Path | None = Field(
+        None,
+        description="the private directory the workers of one plans-serve share "
+        "(metrics, stats, shared-memory table); plans-serve sets it",
+    )
 
     @field_validator("models", "providers", "shm_allowed_uids", mode="before")
     @classmethod
@@ -88,7 +128,9 @@ class Settings(BaseSettings):
     @classmethod
     def _some_provider(cls, value: list[str]) -> list[str]:
         if not all(p.endswith("ExecutionProvider") for p in value):  # empty: the engines pick what runs here
-            raise ValueError(f"PLANS_PROVIDERS must be ONNX Runtime provider names like CPUExecutionProvider; got {value}")
+            raise ValueError(
+                f"PLANS_PROVIDERS must be ONNX Runtime provider names like CPUExecutionProvider; got {value}"
+            )
         return value
 
     @field_validator("optimization")
@@ -103,8 +145,10 @@ class Settings(BaseSettings):
         if self.max_inflight_bytes is None:
             self.max_inflight_bytes = 4 * self.max_body_bytes
         elif self.max_inflight_bytes < self.max_body_bytes:
-            raise ValueError(f"PLANS_MAX_INFLIGHT_BYTES ({self.max_inflight_bytes}) must be at least "
-                             f"PLANS_MAX_BODY_BYTES ({self.max_body_bytes}), or the largest body is never admitted")
+            raise ValueError(
+                f"PLANS_MAX_INFLIGHT_BYTES ({self.max_inflight_bytes}) must be at least "
+                f"PLANS_MAX_BODY_BYTES ({self.max_body_bytes}), or the largest body is never admitted"
+            )
         return self
 
     @field_validator("api_token", "shm_token")
@@ -118,8 +162,9 @@ class Settings(BaseSettings):
     @classmethod
     def _prefix(cls, value: str) -> str:
         if not SHM_PREFIX.fullmatch(value):  # a bare "/" would let every object of the user in
-            raise ValueError(f"PLANS_SHM_KEY_PREFIX must be '/' and at least one of letters, digits, '_', '.', '-'; "
-                             f"got {value!r}")
+            raise ValueError(
+                f"PLANS_SHM_KEY_PREFIX must be '/' and at least one of letters, digits, '_', '.', '-'; got {value!r}"
+            )
         return value
 
     def graph_path(self, model: str, graph: str) -> Path:

@@ -16,6 +16,7 @@ first time a request names it, and drops it once the table no longer has it. A l
 region's lock file, held by each worker that uses the region; unregister takes it exclusively, without waiting,
 or answers 409. No FastAPI here.
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -29,10 +30,11 @@ import stat
 import struct
 import tempfile
 import threading
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -51,8 +53,10 @@ STATUS_FIELDS = ("name", "key", "offset", "byte_size")
 def key_path(key: object) -> Path:
     """The file a POSIX shared-memory key names; 400 for anything that is not one name directly under /dev/shm."""
     if not isinstance(key, str) or not KEY.fullmatch(key) or key.lstrip("/") in (".", ".."):
-        raise bad_request(f"key: {key!r} is not a POSIX shared-memory key (one name of letters, digits, '_', '.', "
-                          "'-', after an optional '/')")
+        raise bad_request(
+            f"key: {key!r} is not a POSIX shared-memory key (one name of letters, digits, '_', '.', "
+            "'-', after an optional '/')"
+        )
     return SHM_DIR / key.lstrip("/")
 
 
@@ -72,8 +76,11 @@ class Policy:
 
     def refusal(self, key: str) -> ApiError:
         """The one answer for every object that may not be registered: whether it exists, or its size, untold."""
-        return ApiError(403, f"key: {key!r} may not be registered here (a key starts with {self.prefix!r} and names "
-                             "a shared-memory object of an allowed owner)")
+        return ApiError(
+            403,
+            f"key: {key!r} may not be registered here (a key starts with {self.prefix!r} and names "
+            "a shared-memory object of an allowed owner)",
+        )
 
     def check_key(self, key: object) -> Path:
         """The object's path: 400 for what is not a key, 403 outside the prefix, before any system call."""
@@ -125,22 +132,32 @@ class Region:
 
     def entry(self) -> dict[str, Any]:
         """Its row in the shared table."""
-        return {"name": self.name, "key": self.key, "offset": self.offset, "byte_size": self.byte_size,
-                "read_only": not self.writable, "id": self.rid}
+        return {
+            "name": self.name,
+            "key": self.key,
+            "offset": self.offset,
+            "byte_size": self.byte_size,
+            "read_only": not self.writable,
+            "id": self.rid,
+        }
 
     def check(self, field: str, offset: int, size: int, write: bool = False) -> int:
         """The object position of bytes [offset, offset + size) of the region; 400 out of range, or read-only."""
         if offset + size > self.byte_size:
-            raise bad_request(f"{field}: offset {offset} + {size} bytes runs past region {self.name!r} of "
-                              f"{self.byte_size} bytes")
+            raise bad_request(
+                f"{field}: offset {offset} + {size} bytes runs past region {self.name!r} of {self.byte_size} bytes"
+            )
         if write and not self.writable:
-            raise bad_request(f"{field}: region {self.name!r} is read-only (the server cannot write its object, or "
-                              "it was registered read_only); outputs cannot be placed there")
+            raise bad_request(
+                f"{field}: region {self.name!r} is read-only (the server cannot write its object, or "
+                "it was registered read_only); outputs cannot be placed there"
+            )
         return self.offset + offset
 
     def truncated(self, field: str) -> ApiError:
-        return bad_request(f"{field}: region {self.name!r} no longer fits its object {self.key!r} (truncated after "
-                           "registration)")
+        return bad_request(
+            f"{field}: region {self.name!r} no longer fits its object {self.key!r} (truncated after registration)"
+        )
 
     def read(self, field: str, offset: int, size: int) -> np.ndarray:
         """A fresh uint8 buffer of bytes [offset, offset + size): a short read (a truncated object) is 400."""
@@ -260,7 +277,7 @@ class Registry:
         if not NAME.fullmatch(name):
             raise bad_request(f"name: {name!r} is not a region name (1 to 128 of letters, digits, '_', '.', ':', '-')")
         if not isinstance(body, dict) or "key" not in body or "byte_size" not in body:
-            raise bad_request("body: expected {\"key\": KEY, \"offset\": N, \"byte_size\": N}")
+            raise bad_request('body: expected {"key": KEY, "offset": N, "byte_size": N}')
         offset, size = count("offset", body.get("offset", 0), 0), count("byte_size", body["byte_size"], 1)
         read_only = body.get("read_only", False)
         if not isinstance(read_only, bool):
@@ -295,8 +312,9 @@ class Registry:
                         try:
                             fcntl.flock(locks[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)  # fails while any request holds it
                         except BlockingIOError:
-                            raise ApiError(409, f"name: region {n!r} is in use by a request; unregister it when it "
-                                                "finishes") from None
+                            raise ApiError(
+                                409, f"name: region {n!r} is in use by a request; unregister it when it finishes"
+                            ) from None
                     for n in names:
                         self._lock_file(entries.pop(n)["id"]).unlink()
                 finally:
@@ -322,8 +340,9 @@ class Registry:
                 try:
                     region = self.regions[name] = self._open(name, self.entries[name])
                 except (ApiError, OSError):
-                    raise bad_request(f"{field}: region {name!r} is registered, but its object can no longer be "
-                                      "opened") from None
+                    raise bad_request(
+                        f"{field}: region {name!r} is registered, but its object can no longer be opened"
+                    ) from None
             if region is None:
                 raise bad_request(f"{field}: no shared-memory region {name!r} is registered")
             region.acquire()

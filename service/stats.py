@@ -6,14 +6,15 @@ own, and its summary merges its live window with the other workers' files, so th
 (percentiles from the merged events, not an average of percentiles). `time.monotonic()` is one clock for every
 process of the machine, so the workers' windows line up.
 """
+
 from __future__ import annotations
 
 import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -46,7 +47,7 @@ class Window:
         with self.lock:
             requests, batches = list(self.requests), list(self.batches)
         out = np.empty((len(requests) + len(batches), 3))
-        out[:len(requests), 0], out[len(requests):, 0] = REQUEST, BATCH
+        out[: len(requests), 0], out[len(requests) :, 0] = REQUEST, BATCH
         out[:, 1:] = np.array(requests + batches, dtype=np.float64).reshape(-1, 2)
         return out
 

@@ -8,6 +8,7 @@ registry), passes SIGTERM on to every worker, each of which drains (`service.cli
 It never imports prometheus_client's values before `PROMETHEUS_MULTIPROC_DIR` is set: workers are fresh
 interpreters that get it in their environment. The design and its alternatives: docs/serving.md.
 """
+
 from __future__ import annotations
 
 import logging
@@ -144,14 +145,33 @@ def serve(count: int, host: str, port: int, log_level: str, drain_timeout_s: flo
     run_dir = Path(tempfile.mkdtemp(prefix="plans-serve-"))  # mode 0700: this user's workers only
     try:
         (run_dir / "metrics").mkdir()
-        env = dict(os.environ, PROMETHEUS_MULTIPROC_DIR=str(run_dir / "metrics"), PLANS_RUN_DIR=str(run_dir),
-                   PLANS_WORKERS=str(count))
+        env = dict(
+            os.environ,
+            PROMETHEUS_MULTIPROC_DIR=str(run_dir / "metrics"),
+            PLANS_RUN_DIR=str(run_dir),
+            PLANS_WORKERS=str(count),
+        )
         if not threads_set:
             env["PLANS_THREADS"] = str(threads_per_worker(count))
-        argv = [sys.executable, "-m", "service.cli", "--worker", "--host", host, "--port", str(holder.getsockname()[1]),
-                "--log-level", log_level]
-        log.info("%d workers on http://%s:%d (threads per session: %s)", count, host, holder.getsockname()[1],
-                 env.get("PLANS_THREADS", "auto"))
+        argv = [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "--worker",
+            "--host",
+            host,
+            "--port",
+            str(holder.getsockname()[1]),
+            "--log-level",
+            log_level,
+        ]
+        log.info(
+            "%d workers on http://%s:%d (threads per session: %s)",
+            count,
+            host,
+            holder.getsockname()[1],
+            env.get("PLANS_THREADS", "auto"),
+        )
         return Supervisor(count, argv, env, drain_timeout_s).run()
     finally:
         holder.close()

@@ -1,12 +1,13 @@
 """Fixtures shared by every test package: the tiny presets exported once, an in-process app and a real server."""
+
 from __future__ import annotations
 
 import hashlib
 import shutil
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 import torch

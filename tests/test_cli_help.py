@@ -1,5 +1,6 @@
 """Every `plans*` command line: its --help shows each option's default, a missing argument is a usage line (no
 traceback), plans-train's defaults are the shipped weights' commands, a missing --variant checkpoint is one line."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,8 +17,14 @@ from model.evaluate import main as eval_main
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
 # (script, subcommand); bare `plans` has no option with a default (it prints the presets)
-COMMANDS = [("plans", ["example"]), ("plans-train", []), ("plans-eval", []), ("plans-export", []),
-            ("plans-analyze", []), ("plans-serve", [])]
+COMMANDS = [
+    ("plans", ["example"]),
+    ("plans-train", []),
+    ("plans-eval", []),
+    ("plans-export", []),
+    ("plans-analyze", []),
+    ("plans-serve", []),
+]
 
 
 def entry_point(script: str):
@@ -34,8 +41,9 @@ def flat(text: str) -> str:
 def test_help_shows_every_fixed_default_of_the_parser(monkeypatch, capsys, script, args):
     shown: list[argparse.ArgumentParser] = []
     print_help = argparse.ArgumentParser.print_help
-    monkeypatch.setattr(argparse.ArgumentParser, "print_help", lambda self, file=None: (shown.append(self),
-                                                                                          print_help(self, file)))
+    monkeypatch.setattr(
+        argparse.ArgumentParser, "print_help", lambda self, file=None: (shown.append(self), print_help(self, file))
+    )
     with pytest.raises(SystemExit) as exit_:
         entry_point(script)([*args, "--help"])
     assert exit_.value.code == 0
@@ -84,8 +92,16 @@ def test_train_refuses_an_unknown_config_field_with_a_usage_line(capsys):
 def test_eval_with_a_missing_variant_checkpoint_is_one_line_naming_what_to_train(tmp_path):
     missing = tmp_path / "prior_only" / "resworld.safetensors"
     with pytest.raises(SystemExit) as exit_:
-        eval_main(["--checkpoint", str(ROOT / "weights" / "resworld.safetensors"), "--out", str(tmp_path),
-                   "--variant", f"prior only={missing}"])
+        eval_main(
+            [
+                "--checkpoint",
+                str(ROOT / "weights" / "resworld.safetensors"),
+                "--out",
+                str(tmp_path),
+                "--variant",
+                f"prior only={missing}",
+            ]
+        )
     message = exit_.value.code
     assert isinstance(message, str) and "\n" not in message
     assert str(missing) in message and "plans-train --preset resworld" in message and "use_prior" in message

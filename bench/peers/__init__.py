@@ -5,6 +5,7 @@ Each adapter is a script run by its own interpreter in its own virtual environme
 (`.venv-peers/<peer>`, from the pinned `<peer>-requirements.txt` beside it), so it imports
 neither this project nor its pins. `PEERS` says how the bench starts each one.
 """
+
 from __future__ import annotations
 
 import sys
@@ -44,20 +45,43 @@ class Peer:
     def infer_path(self, model: str) -> str:
         return f"/v2/models/{model}/infer" if self.protocol == "v2" else "/predict"
 
-    def command(self, onnx_path: Path, model: str, port: int, max_batch_size: int, batch_timeout_ms: float,
-                threads: int) -> list[str]:
-        return [str(self.python), str(self.script), "--model-path", str(onnx_path), "--name", model,
-                "--port", str(port), "--max-batch-size", str(max_batch_size),
-                "--batch-timeout-ms", str(batch_timeout_ms), "--threads", str(threads)]
+    def command(
+        self, onnx_path: Path, model: str, port: int, max_batch_size: int, batch_timeout_ms: float, threads: int
+    ) -> list[str]:
+        return [
+            str(self.python),
+            str(self.script),
+            "--model-path",
+            str(onnx_path),
+            "--name",
+            model,
+            "--port",
+            str(port),
+            "--max-batch-size",
+            str(max_batch_size),
+            "--batch-timeout-ms",
+            str(batch_timeout_ms),
+            "--threads",
+            str(threads),
+        ]
 
 
-PEERS = {p.name: p for p in (
-    Peer("kserve", "v2", "/v2/health/ready"),
-    Peer("litserve", "json", "/health"),
-    # Triton's Python backend stub links the system's libpython3.11: a venv of another 3.11 build fails at model load
-    Peer("triton", "v2", "/v2/models/{model}/ready", package="nvidia-pytriton", base_python="/usr/bin/python3.11",
-         column_scalars=True),
-)}
+PEERS = {
+    p.name: p
+    for p in (
+        Peer("kserve", "v2", "/v2/health/ready"),
+        Peer("litserve", "json", "/health"),
+        # Triton's Python backend stub links the system's libpython3.11: a venv of another 3.11 build fails at model load
+        Peer(
+            "triton",
+            "v2",
+            "/v2/models/{model}/ready",
+            package="nvidia-pytriton",
+            base_python="/usr/bin/python3.11",
+            column_scalars=True,
+        ),
+    )
+}
 
 
 def ensure_venv(peer: Peer, timeout_s: float = 1200.0) -> Path:
@@ -71,6 +95,10 @@ def ensure_venv(peer: Peer, timeout_s: float = 1200.0) -> Path:
         return peer.python
     print(f"creating {VENVS / peer.name} from {peer.requirements} (once)", flush=True)
     subprocess.run([peer.base_python, "-m", "venv", "--clear", str(VENVS / peer.name)], check=True, timeout=120)
-    subprocess.run([str(peer.python), "-m", "pip", "install", "--quiet", "-r", str(peer.requirements)], check=True, timeout=timeout_s)
+    subprocess.run(
+        [str(peer.python), "-m", "pip", "install", "--quiet", "-r", str(peer.requirements)],
+        check=True,
+        timeout=timeout_s,
+    )
     stamp.write_text(want)
     return peer.python

@@ -2,6 +2,7 @@
 KServe's Python model server and Triton through PyTriton (V2 binary: the same body bytes as ours) and
 LitServe (the v1 JSON body: the same bytes as ours), each started in turn on a loopback port with its own
 batching on and the same ONNX Runtime thread settings as ours."""
+
 from __future__ import annotations
 
 import argparse
@@ -49,14 +50,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:
-    run(Options(preset=args.preset, peers=args.peers, concurrency=args.concurrency, duration_s=args.duration,
-                max_batch_size=args.max_batch_size, batch_timeout_ms=args.batch_timeout_ms, threads=args.threads,
-                **cli.results(args, command)))
+    run(
+        Options(
+            preset=args.preset,
+            peers=args.peers,
+            concurrency=args.concurrency,
+            duration_s=args.duration,
+            max_batch_size=args.max_batch_size,
+            batch_timeout_ms=args.batch_timeout_ms,
+            threads=args.threads,
+            **cli.results(args, command),
+        )
+    )
     cli.print_markdown(args)
 
 
-def check_answer(url: str, protocol: str, model: str, feeds: dict[str, np.ndarray], outputs: list[str],
-                 want: dict[str, np.ndarray], path: str | None = None, column_scalars: bool = False) -> None:
+def check_answer(
+    url: str,
+    protocol: str,
+    model: str,
+    feeds: dict[str, np.ndarray],
+    outputs: list[str],
+    want: dict[str, np.ndarray],
+    path: str | None = None,
+    column_scalars: bool = False,
+) -> None:
     """One request through the server must give in-process ONNX Runtime's outputs (`column_scalars`: a
     per-sample scalar may come back as (B, 1), as Triton's API shapes it)."""
     if protocol == "v2":
@@ -84,9 +102,21 @@ def load_rows(name: str, protocol: str, srv: server.Server, url: str, body, opts
         cpu0 = srv.cpu_seconds()
         r = run_wrk(url, body, n, opts.duration_s)
         lat = r["latency_ms"]
-        rows.append({"server": name, "protocol": protocol, "connections": n, "rps": r["rps"], "samples_per_s": r["samples_per_s"],
-                     "p50_ms": lat["p50"], "p99_ms": lat["p99"], "errors": r["errors"], "requests": r["requests"],
-                     "client_cpu_s": r["client_cpu_s"], "server_cpu_s": srv.cpu_seconds() - cpu0})
+        rows.append(
+            {
+                "server": name,
+                "protocol": protocol,
+                "connections": n,
+                "rps": r["rps"],
+                "samples_per_s": r["samples_per_s"],
+                "p50_ms": lat["p50"],
+                "p99_ms": lat["p99"],
+                "errors": r["errors"],
+                "requests": r["requests"],
+                "client_cpu_s": r["client_cpu_s"],
+                "server_cpu_s": srv.cpu_seconds() - cpu0,
+            }
+        )
         bar.update()
     return rows
 
@@ -114,7 +144,9 @@ def run(opts: Options) -> dict:
     peers: list[Peer] = [PEERS[p] for p in opts.peers]
     for p in peers:
         ensure_venv(p)
-    protocols = list(dict.fromkeys([*opts.our_protocols, *(p.protocol for p in peers)]))  # ours over every peer's protocol
+    protocols = list(
+        dict.fromkeys([*opts.our_protocols, *(p.protocol for p in peers)])
+    )  # ours over every peer's protocol
     bodies = {protocol: wire.BODIES[protocol](feeds, outputs) for protocol in protocols}
     env = {"PLANS_MAX_BATCH_SIZE": str(opts.max_batch_size), "PLANS_THREADS": str(opts.threads)}  # queue delay: ours
     rows: list[dict] = []
@@ -130,15 +162,22 @@ def run(opts: Options) -> dict:
             cmd = p.command(bm.onnx_path, opts.preset, port, opts.max_batch_size, opts.batch_timeout_ms, opts.threads)
             with server.Server(cmd, port, p.ready_path(opts.preset), opts.out / "logs" / f"peers-{p.name}.log") as srv:
                 url = srv.url + p.infer_path(opts.preset)
-                check_answer(srv.url, p.protocol, opts.preset, feeds, outputs, want, p.infer_path(opts.preset),
-                             p.column_scalars)
+                check_answer(
+                    srv.url, p.protocol, opts.preset, feeds, outputs, want, p.infer_path(opts.preset), p.column_scalars
+                )
                 rows += load_rows(p.name, p.protocol, srv, url, bodies[p.protocol], opts, bar)
     add_ratios(rows)
-    result = report.header(opts.command) | {"preset": opts.preset, "weights": bm.weights, "duration_s": opts.duration_s,
-                                            "max_batch_size": opts.max_batch_size, "batch_timeout_ms": opts.batch_timeout_ms,
-                                            "threads": opts.threads,
-                                            "request_bytes": {k: len(b.data) for k, b in bodies.items()}, "rows": rows,
-                                            "peer_versions": {p.name: requirement_version(p) for p in peers}}
+    result = report.header(opts.command) | {
+        "preset": opts.preset,
+        "weights": bm.weights,
+        "duration_s": opts.duration_s,
+        "max_batch_size": opts.max_batch_size,
+        "batch_timeout_ms": opts.batch_timeout_ms,
+        "threads": opts.threads,
+        "request_bytes": {k: len(b.data) for k, b in bodies.items()},
+        "rows": rows,
+        "peer_versions": {p.name: requirement_version(p) for p in peers},
+    }
     report.write(opts.out, opts.name, result, markdown(result))
     plot(result, opts.out / f"{opts.name}.png")
     return result
@@ -153,16 +192,29 @@ def requirement_version(peer: Peer) -> str:
 
 
 def markdown(result: dict) -> str:
-    cols = [("server", "server", ""), ("protocol", "protocol", ""), ("conns", "connections", "d"), ("req/s", "rps", ".1f"),
-            ("p50 ms", "p50_ms", ".2f"), ("p99 ms", "p99_ms", ".2f"), ("ours / its req/s", "ours_throughput_x", ".2f"),
-            ("its p99 / ours", "p99_vs_ours_x", ".2f"), ("ours best", "ours_best", ""), ("ours best / its req/s", "ours_best_throughput_x", ".2f"),
-            ("its p99 / ours best", "p99_vs_ours_best_x", ".2f"), ("errors", "errors", "d"), ("client CPU s", "client_cpu_s", ".2f"),
-            ("server CPU s", "server_cpu_s", ".2f")]
-    head = (f"{result['preset']}, B=1 requests, {result['duration_s']:g} s per run, batching on where the server has it: "
-            f"max batch {result['max_batch_size']}, ours with its default queue delay, LitServe's batch_timeout and "
-            f"Triton's queue delay {result['batch_timeout_ms']:g} ms; KServe's Python server has no batcher. "
-            f"ONNX Runtime intra-op threads everywhere: {result['threads'] or 'its default'}. Peers: "
-            + ", ".join(f"{k} {v}" for k, v in result["peer_versions"].items()))
+    cols = [
+        ("server", "server", ""),
+        ("protocol", "protocol", ""),
+        ("conns", "connections", "d"),
+        ("req/s", "rps", ".1f"),
+        ("p50 ms", "p50_ms", ".2f"),
+        ("p99 ms", "p99_ms", ".2f"),
+        ("ours / its req/s", "ours_throughput_x", ".2f"),
+        ("its p99 / ours", "p99_vs_ours_x", ".2f"),
+        ("ours best", "ours_best", ""),
+        ("ours best / its req/s", "ours_best_throughput_x", ".2f"),
+        ("its p99 / ours best", "p99_vs_ours_best_x", ".2f"),
+        ("errors", "errors", "d"),
+        ("client CPU s", "client_cpu_s", ".2f"),
+        ("server CPU s", "server_cpu_s", ".2f"),
+    ]
+    head = (
+        f"{result['preset']}, B=1 requests, {result['duration_s']:g} s per run, batching on where the server has it: "
+        f"max batch {result['max_batch_size']}, ours with its default queue delay, LitServe's batch_timeout and "
+        f"Triton's queue delay {result['batch_timeout_ms']:g} ms; KServe's Python server has no batcher. "
+        f"ONNX Runtime intra-op threads everywhere: {result['threads'] or 'its default'}. Peers: "
+        + ", ".join(f"{k} {v}" for k, v in result["peer_versions"].items())
+    )
     return head + "\n\n" + report.table(result["rows"], cols)
 
 

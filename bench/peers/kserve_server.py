@@ -6,6 +6,7 @@ agent sidecar, not part of the `kserve` package, so this server runs one request
 (its batching flags are accepted and reported, not used). The one change to KServe: its REST
 server is bound to 127.0.0.1 (kserve 0.21 hard-codes 0.0.0.0); gRPC is off.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,8 +38,9 @@ class OnnxModel(kserve.Model):
         self.load()
 
     def load(self) -> bool:
-        self.session = ort.InferenceSession(self.path, session_options(self.threads),
-                                            providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(
+            self.path, session_options(self.threads), providers=["CPUExecutionProvider"]
+        )
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs() if o.name not in HIDDEN]
         self.ready = True
@@ -55,7 +57,9 @@ class OnnxModel(kserve.Model):
             out = InferOutput(name=name, shape=list(array.shape), datatype=from_np_dtype(array.dtype))
             out.set_data_from_numpy(array, binary_data=True)
             outputs.append(out)
-        return InferResponse(response_id=payload.id or "", model_name=self.name, infer_outputs=outputs, use_binary_outputs=True)
+        return InferResponse(
+            response_id=payload.id or "", model_name=self.name, infer_outputs=outputs, use_binary_outputs=True
+        )
 
 
 def bind_loopback() -> None:

@@ -5,6 +5,7 @@ It takes the plans v1 JSON body (`{"inputs": {name: {dtype, shape, data: base64}
 {"lambda": ..}}`) on LitServe's own `/predict` route and answers in the same form, with LitServe's
 batching on (`max_batch_size`, `batch_timeout`), one CPU worker, on 127.0.0.1.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,7 +31,11 @@ def decode_tensor(t: dict) -> np.ndarray:
 
 
 def encode_tensor(a: np.ndarray) -> dict:
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}
+    return {
+        "dtype": a.dtype.name,
+        "shape": list(a.shape),
+        "data": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode(),
+    }
 
 
 class OnnxAPI(ls.LitAPI):
@@ -41,8 +46,9 @@ class OnnxAPI(ls.LitAPI):
         self.path, self.threads = path, threads
 
     def setup(self, device: str) -> None:
-        self.session = ort.InferenceSession(self.path, session_options(self.threads),
-                                            providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(
+            self.path, session_options(self.threads), providers=["CPUExecutionProvider"]
+        )
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs() if o.name not in HIDDEN]
 
@@ -79,8 +85,9 @@ def main() -> None:
     parser.add_argument("--batch-timeout-ms", type=float, default=2.0)
     parser.add_argument("--threads", type=int, default=0)
     args = parser.parse_args()
-    api = OnnxAPI(args.model_path, args.threads, max_batch_size=args.max_batch_size,
-                  batch_timeout=args.batch_timeout_ms / 1000.0)
+    api = OnnxAPI(
+        args.model_path, args.threads, max_batch_size=args.max_batch_size, batch_timeout=args.batch_timeout_ms / 1000.0
+    )
     server = ls.LitServer(api, accelerator="cpu", workers_per_device=1, timeout=30)
     server.run(host="127.0.0.1", port=args.port, generate_client_file=False)
 

@@ -8,6 +8,7 @@ binary tensor extension, so it takes the very bytes KServe takes. HTTP only, on 
 metrics are off. A per-sample scalar (`best_anchor`, graph shape [B]) is [B, 1] on Triton's wire: a
 batched model's tensor needs dims beyond the batch axis, so Triton's API shape for it is dims [1].
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,8 +20,12 @@ from pytriton.proxy.types import Request
 from pytriton.triton import Triton, TritonConfig
 
 HIDDEN = ("cost_logits",)  # the same default outputs as the plans service
-DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(int64)": np.int64,
-          "tensor(int32)": np.int32}
+DTYPES = {
+    "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(int64)": np.int64,
+    "tensor(int32)": np.int32,
+}
 
 
 class OnnxFunction:
@@ -46,8 +51,10 @@ class OnnxFunction:
         each = [self.feeds(r) for r in requests]
         sizes = [next(iter(f.values())).shape[0] for f in each]
         batch = {n: np.concatenate([f[n] for f in each]) for n in each[0]}
-        arrays = {n: a.reshape(len(a), -1) if a.ndim == 1 else a  # (B,) -> (B, 1): Triton's dims [1]
-                  for n, a in zip(self.output_names, self.session.run(self.output_names, batch))}
+        arrays = {
+            n: a.reshape(len(a), -1) if a.ndim == 1 else a  # (B,) -> (B, 1): Triton's dims [1]
+            for n, a in zip(self.output_names, self.session.run(self.output_names, batch))
+        }
         bounds = np.cumsum([0, *sizes])
         return [{n: a[lo:hi] for n, a in arrays.items()} for lo, hi in zip(bounds[:-1], bounds[1:])]
 
@@ -72,9 +79,13 @@ def main() -> None:
     batcher = DynamicBatcher(max_queue_delay_microseconds=int(args.batch_timeout_ms * 1000))
     config = TritonConfig(http_address="127.0.0.1", http_port=args.port, allow_grpc=False, allow_metrics=False)
     with Triton(config=config) as triton:
-        triton.bind(model_name=args.name, infer_func=fn, inputs=tensors(fn.session.get_inputs(), skip=("lam",)),
-                    outputs=tensors(fn.session.get_outputs(), skip=HIDDEN),
-                    config=ModelConfig(max_batch_size=args.max_batch_size, batcher=batcher))
+        triton.bind(
+            model_name=args.name,
+            infer_func=fn,
+            inputs=tensors(fn.session.get_inputs(), skip=("lam",)),
+            outputs=tensors(fn.session.get_outputs(), skip=HIDDEN),
+            config=ModelConfig(max_batch_size=args.max_batch_size, batcher=batcher),
+        )
         triton.serve()
 
 

@@ -6,6 +6,7 @@
 Arguments are the service settings (the fields of `service.settings.Settings`, as in `PLANS_*`) plus
 the deployment options below; each replica builds its own app (its engines, batcher and metrics).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -58,7 +59,11 @@ def deployment_options(opts: dict[str, str]) -> dict[str, Any]:
     }
     if "num_replicas" in opts:
         return options | {"num_replicas": int(opts["num_replicas"]), "autoscaling_config": None}
-    autoscaling = {"min_replicas": int(o["min_replicas"]), "max_replicas": int(o["max_replicas"]), "target_ongoing_requests": o["target_ongoing_requests"]}
+    autoscaling = {
+        "min_replicas": int(o["min_replicas"]),
+        "max_replicas": int(o["max_replicas"]),
+        "target_ongoing_requests": o["target_ongoing_requests"],
+    }
     return options | {"autoscaling_config": autoscaling}
 
 

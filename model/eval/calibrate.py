@@ -7,6 +7,7 @@ checkpoint that carries them (same weights). Every number here is measured in th
   where log(1 - sigmoid(c)) is about 0) bite exactly as much as imitating the expert asks for.
 - the default lambda, per source, on VALIDATION scenes (a split of their own, apart from plans-eval's test scenes):
   the lambda of the sweep with the best mean PDMS-like score (model.eval.driving)."""
+
 from __future__ import annotations
 
 import argparse
@@ -53,10 +54,14 @@ def collect(model: PlanS, split: int, seed: int, scenes: int, batch_size: int, t
                 acc["tables"] += candidate_tables(samples, batch["anchors"], model.cfg.dt)[0]
                 acc["samples"] += samples
                 acc["anchors"].append(batch["anchors"])
-    out = {"costs": {s: torch.cat(v) for s, v in acc["costs"].items()}, "scores": torch.cat(acc["scores"]),
-           "target": torch.cat(acc["target"])}
-    return out | ({"tables": acc["tables"], "samples": acc["samples"], "anchors": torch.cat(acc["anchors"])}
-                  if tables else {})
+    out = {
+        "costs": {s: torch.cat(v) for s, v in acc["costs"].items()},
+        "scores": torch.cat(acc["scores"]),
+        "target": torch.cat(acc["target"]),
+    }
+    return out | (
+        {"tables": acc["tables"], "samples": acc["samples"], "anchors": torch.cat(acc["anchors"])} if tables else {}
+    )
 
 
 def fit_scale_offset(cost: torch.Tensor, scores: torch.Tensor, target: torch.Tensor) -> tuple[float, float]:
@@ -85,22 +90,36 @@ def lambda_sweep(cost: torch.Tensor, valid: dict) -> dict[float, dict[str, float
     return out
 
 
-def calibrate(model: PlanS, seed: int, train_scenes: int, valid_scenes: int, batch_size: int
-              ) -> tuple[Calibration, dict]:
+def calibrate(
+    model: PlanS, seed: int, train_scenes: int, valid_scenes: int, batch_size: int
+) -> tuple[Calibration, dict]:
     """Fit every source's calibration (training scenes) and default lambda (validation scenes); returns it and
     the record of the fit (the validation sweep of every source)."""
     set_calibration(model, identity(model))
     train = collect(model, TRAIN_SPLIT, seed, train_scenes, batch_size, tables=False)
     valid = collect(model, VALID_SPLIT, seed, valid_scenes, batch_size, tables=True)
-    calibration, record = {}, {"train_scenes": train_scenes, "valid_scenes": valid_scenes, "seed": seed,
-                               "train_split": TRAIN_SPLIT, "valid_split": VALID_SPLIT, "sources": {}}
+    calibration, record = (
+        {},
+        {
+            "train_scenes": train_scenes,
+            "valid_scenes": valid_scenes,
+            "seed": seed,
+            "train_split": TRAIN_SPLIT,
+            "valid_split": VALID_SPLIT,
+            "sources": {},
+        },
+    )
     for source in COST_SOURCES:
         scale, offset = fit_scale_offset(train["costs"][source], train["scores"], train["target"])
         table = lambda_sweep(scale * valid["costs"][source] + offset, valid)
         best = max(LAMBDAS, key=lambda lam: (table[lam]["score"], -lam))  # a tie goes to the smaller lambda
         calibration[source] = SourceCalibration(scale, offset, best)
-        record["sources"][source] = {"scale": scale, "offset": offset, "default_lambda": best,
-                                     "validation": {f"{lam:g}": v for lam, v in table.items()}}
+        record["sources"][source] = {
+            "scale": scale,
+            "offset": offset,
+            "default_lambda": best,
+            "validation": {f"{lam:g}": v for lam, v in table.items()},
+        }
     native_idx = valid["scores"].argmax(dim=1).numpy()
     native = selection_metrics(valid["tables"], native_idx, valid["samples"], valid["anchors"])
     record["native_validation"] = {k: float(np.mean(native[k])) for k in ("score", "collision", "progress_m")}

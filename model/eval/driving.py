@@ -6,6 +6,7 @@ Every function scores many candidate trajectories (A, T, 2) of one scene at once
 anchor are computed once per scene and any selection (native, rule, learned, residual, any lambda) is an
 index into them; ego progress is normalised by the best progress among the scene's safe anchors, as NAVSIM
 normalises by the best of its safe proposals."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,12 +19,22 @@ TTC_BOUND_S, TTC_STEP_S = 1.0, 0.1  # constant-velocity projection horizon and s
 MIN_PROGRESS_M = 5.0  # NAVSIM: when the best safe progress is below this, every progress scores 1
 # nuPlan's / NAVSIM's comfort bounds: (low, high) of each quantity, SI units
 COMFORT_BOUNDS = {
-    "lon_accel": (-4.05, 2.40), "lat_accel": (-4.89, 4.89), "lon_jerk": (-4.13, 4.13),
-    "jerk": (0.0, 8.37), "yaw_rate": (-0.95, 0.95), "yaw_accel": (-1.93, 1.93),
+    "lon_accel": (-4.05, 2.40),
+    "lat_accel": (-4.89, 4.89),
+    "lon_jerk": (-4.13, 4.13),
+    "jerk": (0.0, 8.37),
+    "yaw_rate": (-0.95, 0.95),
+    "yaw_accel": (-1.93, 1.93),
 }
 WEIGHTS = {"ego_progress": 5.0, "time_to_collision_within_bound": 5.0, "comfort": 2.0}  # NAVSIM's, sum 12
-COLUMNS = ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
-           "time_to_collision_within_bound", "comfort", "score")  # NAVSIM's per-scene CSV, after token, valid
+COLUMNS = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "comfort",
+    "score",
+)  # NAVSIM's per-scene CSV, after token, valid
 
 
 def half_extent(heading: np.ndarray, half_len: np.ndarray, half_wid: np.ndarray, axis: np.ndarray) -> np.ndarray:
@@ -78,8 +89,14 @@ def comfort(trajs: np.ndarray, previous: np.ndarray, dt: float) -> np.ndarray:
     lat = fwd[..., 0] * k["accel"][..., 1] - fwd[..., 1] * k["accel"][..., 0]
     jerk = np.diff(k["accel"], axis=1) / dt
     yaw_rate = np.diff(k["heading"], axis=1) / dt
-    values = {"lon_accel": lon, "lat_accel": lat, "lon_jerk": np.diff(lon, axis=1) / dt,
-              "jerk": np.linalg.norm(jerk, axis=-1), "yaw_rate": yaw_rate, "yaw_accel": np.diff(yaw_rate, axis=1) / dt}
+    values = {
+        "lon_accel": lon,
+        "lat_accel": lat,
+        "lon_jerk": np.diff(lon, axis=1) / dt,
+        "jerk": np.linalg.norm(jerk, axis=-1),
+        "yaw_rate": yaw_rate,
+        "yaw_accel": np.diff(yaw_rate, axis=1) / dt,
+    }
     ok = np.ones(trajs.shape[0], dtype=bool)
     for name, (lo, hi) in COMFORT_BOUNDS.items():
         ok &= ((values[name] >= lo) & (values[name] <= hi)).all(axis=1)
@@ -101,8 +118,9 @@ def ego_boxes(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, heading[..., None], half], axis=-1)
 
 
-def at_fault(ego: np.ndarray, heading: np.ndarray, moving: np.ndarray, agents: np.ndarray, static: np.ndarray
-             ) -> np.ndarray:
+def at_fault(
+    ego: np.ndarray, heading: np.ndarray, moving: np.ndarray, agents: np.ndarray, static: np.ndarray
+) -> np.ndarray:
     """(..., N) overlaps of ego boxes (..., 5) with agent boxes (..., N, 5) that count against the ego: it moves,
     and the agent is static (N,) or its centre is ahead of the ego's (NAVSIM does not blame an ego hit from behind)."""
     e = ego[..., None, :]

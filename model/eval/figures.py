@@ -1,5 +1,6 @@
 """The evaluation's shared figure pieces (matplotlib, imported only when a figure is drawn): a map in the ego
 frame and the four channels under each style. Each preset draws its own planning figure (model.presets)."""
+
 from __future__ import annotations
 
 from pathlib import Path

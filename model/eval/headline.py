@@ -1,6 +1,7 @@
 """The wote report's headline: each selection at its default lambda against the native scores, every figure a
 mean over test scenes with its 95% bootstrap interval (model.eval.stats), and the goals they are held to.
 Every goal stays in the report, met or not."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,16 @@ from model.contract import COST_SOURCES
 from model.eval.selection import EXPERT, NATIVE
 from model.eval.stats import apart, bootstrap, mean_interval, ratio_interval
 
-HEADLINE_METRICS = ("score", "collision", "offroad", "progress_m", "ego_progress", "time_to_collision_within_bound",
-                    "comfort", "l2")
+HEADLINE_METRICS = (
+    "score",
+    "collision",
+    "offroad",
+    "progress_m",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "comfort",
+    "l2",
+)
 GOAL_CR_CUT = 0.40  # relative cut of the native collision rate, every cost source (the original goal)
 GOAL_RULE_CUT = 0.20  # the rule source's cut ...
 GOAL_PROGRESS = 0.90  # ... while keeping this share of the native progress (m); learned and residual too
@@ -51,12 +60,14 @@ def headline_goals(report: dict) -> dict[str, dict]:
         cut = h[source]["collision_cut"]
         out[f"collision_cut_{source}"] = goal(cut, f">= {GOAL_CR_CUT}", cut["value"] >= GOAL_CR_CUT)
     rule = h["rule"]
-    out["collision_cut_rule_min"] = goal(rule["collision_cut"], f">= {GOAL_RULE_CUT}",
-                                         rule["collision_cut"]["value"] >= GOAL_RULE_CUT)
+    out["collision_cut_rule_min"] = goal(
+        rule["collision_cut"], f">= {GOAL_RULE_CUT}", rule["collision_cut"]["value"] >= GOAL_RULE_CUT
+    )
     for source in COST_SOURCES:
         kept = h[source]["progress_kept"]
         out[f"progress_kept_{source}"] = goal(kept, f">= {GOAL_PROGRESS} of native", kept["value"] >= GOAL_PROGRESS)
     learned, native = h["learned"]["score"], h[NATIVE]["score"]
-    out["pdms_learned_over_native"] = goal(learned, f"interval above native's [{native['lo']:.3f}, {native['hi']:.3f}]",
-                                           apart(learned, native))
+    out["pdms_learned_over_native"] = goal(
+        learned, f"interval above native's [{native['lo']:.3f}, {native['hi']:.3f}]", apart(learned, native)
+    )
     return out

@@ -1,5 +1,6 @@
 """The evaluation loop: held-out synthetic scenes in batches, each batch measured by its preset's hooks and
 by the shared map and style metrics, then averaged into the report dict."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -79,8 +80,14 @@ def evaluate(
             _append(style, style_metrics(style_maps(preset, model, b, samples), band))
             keep = keep or (b, samples)
     per_scene = _concat(plan)
-    report = {"preset": cfg.name, "world": "synthetic (model.world)", "scenes": scenes, "seed": seed,
-              "split": EVAL_SPLIT, "grid": [cfg.grid_h, cfg.grid_w]}
+    report = {
+        "preset": cfg.name,
+        "world": "synthetic (model.world)",
+        "scenes": scenes,
+        "seed": seed,
+        "split": EVAL_SPLIT,
+        "grid": [cfg.grid_h, cfg.grid_w],
+    }
     if calibration := get_calibration(model):
         report["calibration"] = {k: dataclasses.asdict(v) for k, v in calibration.items()}
     report["maps"] = {source: map_metrics(p, gts) for source, p in probs.items()}

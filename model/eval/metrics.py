@@ -1,6 +1,7 @@
 """The evaluation's metrics, as plain functions of arrays and scenes: cost maps against ground truth, resworld's
 waypoints against the scene geometry (wote's driving metrics are model.eval.driving), style ordering, and the
 goals they are held to."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -72,8 +73,10 @@ def style_metrics(maps: dict[str, torch.Tensor], band: torch.Tensor) -> dict[str
         dyn = (m[:, 0] * band).sum(dim=(1, 2)) / band.sum(dim=(1, 2)).clamp(min=1)
         out[f"band_{name}"] = torch.where(band.any(dim=(1, 2)), dyn, torch.nan).numpy()
     ref = maps["neutral"][:, 3]
-    change = [(maps[n][:, 3] - ref).abs().sum(dim=(1, 2)) / ref.sum(dim=(1, 2)).clamp(min=1e-6)
-              for n in ("conservative", "aggressive")]
+    change = [
+        (maps[n][:, 3] - ref).abs().sum(dim=(1, 2)) / ref.sum(dim=(1, 2)).clamp(min=1e-6)
+        for n in ("conservative", "aggressive")
+    ]
     out["drivability_change"] = torch.maximum(*change).numpy()
     return out
 

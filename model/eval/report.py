@@ -1,4 +1,5 @@
 """The report of one evaluation: report.json, report.md (the same numbers as tables) and the figures."""
+
 from __future__ import annotations
 
 import csv
@@ -31,9 +32,13 @@ def _table(header: list[str], rows: list[list]) -> list[str]:
 def markdown(report: dict) -> str:
     """report.md: the same numbers as report.json, as tables."""
     h, w = report["grid"]
-    lines = [f"# {report['preset']} on the synthetic world", "",
-             f"Held-out synthetic scenes: {report['scenes']} (seed {report['seed']}), grid {h}x{w}. "
-             "These are not nuScenes or NAVSIM numbers.", ""]
+    lines = [
+        f"# {report['preset']} on the synthetic world",
+        "",
+        f"Held-out synthetic scenes: {report['scenes']} (seed {report['seed']}), grid {h}x{w}. "
+        "These are not nuScenes or NAVSIM numbers.",
+        "",
+    ]
     if ckpt := report.get("checkpoint"):
         lines += [f"Checkpoint `{ckpt['file']}`, sha256 `{ckpt['sha256']}`.", ""]
     lines += ["## Cost map against ground truth", ""]
@@ -49,8 +54,9 @@ def markdown(report: dict) -> str:
     lines += headline_lines(report) + seed_lines(report)
     lines += ["", "## Style", ""] + _table(["metric", "value"], [[k, v] for k, v in report["style"].items()])
     lines += ["", "## Goals", ""]
-    goals = [[k, g["value"], _interval(g), g["target"], "yes" if g["met"] else "no"]
-             for k, g in report["goals"].items()]
+    goals = [
+        [k, g["value"], _interval(g), g["target"], "yes" if g["met"] else "no"] for k, g in report["goals"].items()
+    ]
     return "\n".join(lines + _table(["goal", "value", "95% interval", "target", "met"], goals)) + "\n"
 
 
@@ -83,8 +89,11 @@ def seed_lines(report: dict) -> list[str]:
     seeds = report["seeds"]
     runs = list(seeds["runs"])
     lines = ["", f"### Training seeds (shipped weights: {seeds['shipped']})", ""]
-    body = [[f"{sel}: {m}", *(seeds["runs"][r]["headline"][sel][m]["value"] for r in runs), fmt(v)]
-            for sel, metrics in seeds["over_seeds"].items() for m, v in metrics.items()]
+    body = [
+        [f"{sel}: {m}", *(seeds["runs"][r]["headline"][sel][m]["value"] for r in runs), fmt(v)]
+        for sel, metrics in seeds["over_seeds"].items()
+        for m, v in metrics.items()
+    ]
     return lines + _table(["selection: metric", *runs, "mean [95% t interval over seeds]"], body)
 
 
@@ -112,14 +121,21 @@ def figure_of_styles(model: PlanS, kept: dict, path: Path) -> None:
     rows = {"ground truth": b["cost_gt"][i].numpy()}
     maps = style_maps(preset_for(model.cfg), model, one, samples[i : i + 1])
     rows |= {name: m[0].numpy() for name, m in maps.items()}
-    title = (f"{model.cfg.name}: learned cost map under three styles "
-             f"(synthetic scene, ego speed {samples[i].scene.speed:.1f} m/s)")
+    title = (
+        f"{model.cfg.name}: learned cost map under three styles "
+        f"(synthetic scene, ego speed {samples[i].scene.speed:.1f} m/s)"
+    )
     figure_styles(rows, model.cfg, title, path)
 
 
 def write_report(
-    model: PlanS, out: Path, scenes: int, seed: int, batch_size: int,
-    variants: dict[str, PlanS] | None = None, checkpoint: Path | None = None,
+    model: PlanS,
+    out: Path,
+    scenes: int,
+    seed: int,
+    batch_size: int,
+    variants: dict[str, PlanS] | None = None,
+    checkpoint: Path | None = None,
 ) -> tuple[dict, list[Path]]:
     """Evaluate and write report.json, report.md, the figures and (wote) the per-scene CSVs into `out`;
     returns the report and the files written (besides the preset's planning figure)."""

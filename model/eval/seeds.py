@@ -2,6 +2,7 @@
 Each seed is its own checkpoint, calibrated and evaluated on the same test scenes; the report names which seed
 its own weights are. Intervals over seeds are Student-t intervals of the mean (a bootstrap over 2-3 runs is
 meaningless); the per-seed figures keep their own bootstrap intervals over scenes."""
+
 from __future__ import annotations
 
 import argparse
@@ -27,11 +28,18 @@ def seed_summary(reports: dict[str, dict], shipped: str) -> dict:
     """Per run its headline figures (selection -> metric -> value [interval over scenes]); over runs the mean
     with its t interval. `shipped` names the run whose weights are the shipped ones."""
     selections = list(next(iter(reports.values()))["headline"])
-    runs = {name: {"checkpoint": r.get("checkpoint", {}), "calibration": r.get("calibration", {}),
-                   "headline": {s: {m: r["headline"][s][m] for m in SEED_METRICS} for s in selections}}
-            for name, r in reports.items()}
-    over = {s: {m: t_interval([r["headline"][s][m]["value"] for r in reports.values()]) for m in SEED_METRICS}
-            for s in selections}
+    runs = {
+        name: {
+            "checkpoint": r.get("checkpoint", {}),
+            "calibration": r.get("calibration", {}),
+            "headline": {s: {m: r["headline"][s][m] for m in SEED_METRICS} for s in selections},
+        }
+        for name, r in reports.items()
+    }
+    over = {
+        s: {m: t_interval([r["headline"][s][m]["value"] for r in reports.values()]) for m in SEED_METRICS}
+        for s in selections
+    }
     return {"shipped": shipped, "runs": runs, "over_seeds": over}
 
 

@@ -1,6 +1,7 @@
 """Which anchor each wote selection picks, and its driving metrics: the native scores alone, and fusion with each
 cost source's (calibrated) anchor cost over one lambda sweep. Every candidate's metrics are computed once per scene
 (model.eval.driving), so a selection is an index into them."""
+
 from __future__ import annotations
 
 import numpy as np

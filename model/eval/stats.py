@@ -1,5 +1,6 @@
 """Intervals for the report's headline figures: the percentile bootstrap over scenes, paired when a figure
 compares selections (the same resampled scenes for both), so a comparison's interval carries its pairing."""
+
 from __future__ import annotations
 
 from collections.abc import Callable

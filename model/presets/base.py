@@ -1,6 +1,7 @@
 """`Preset`: everything that differs between the PLAN-S presets, as hooks of one abstract class (one subclass
 per preset, in model.presets.wote and model.presets.resworld); `PlanS`: the graphs of one preset, what a
 checkpoint holds. Code above this module asks the preset instead of testing which config it holds."""
+
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
@@ -87,8 +88,9 @@ class Preset(ABC):
     def example_inputs(self, graph: str, batch: int = 2, anchors: int | None = None, seed: int = 0) -> Batch:
         """Random, contract-shaped keyword inputs of one graph (`anchors` anchors for a scorer)."""
         if graph not in self.graph_types:
-            raise ValueError(f"unknown graph {graph!r} for preset {self.name}; "
-                             f"expected one of {list(self.graph_types)}")
+            raise ValueError(
+                f"unknown graph {graph!r} for preset {self.name}; expected one of {list(self.graph_types)}"
+            )
         full = self.example_batch(torch.Generator().manual_seed(seed), batch, anchors)
         return {name: full[name] for name in self.graph_types[graph].input_names}
 
@@ -158,8 +160,9 @@ class Preset(ABC):
 def preset_for(cfg: PlanSConfig) -> Preset:
     """The preset of a config."""
     if cfg.preset not in Preset.registry:
-        raise ValueError(f"no PLAN-S preset {cfg.preset!r} ({type(cfg).__name__}); "
-                         f"expected one of {sorted(Preset.registry)}")
+        raise ValueError(
+            f"no PLAN-S preset {cfg.preset!r} ({type(cfg).__name__}); expected one of {sorted(Preset.registry)}"
+        )
     return Preset.registry[cfg.preset](cfg)
 
 

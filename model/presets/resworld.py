@@ -1,5 +1,6 @@
 """The resworld preset: a regression host (ResWorld on nuScenes) whose waypoint queries PLAN-S couples to
 the cost map (an upstream prior and downstream cost gates); ablations are evaluated as `variants`."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -50,8 +51,10 @@ class ResWorldPreset(Preset):
         """Cost BCE plus waypoint L2 of the coupler."""
         style = self.training_style(model, batch["history"])
         out = model.graphs["coupler"](batch["bev"], batch["ego"], style, batch["queries"])
-        return {"cost": cost_loss(out.cost_logits, batch["cost_gt"]),
-                "plan": waypoint_loss(out.waypoints, batch["expert"])}
+        return {
+            "cost": cost_loss(out.cost_logits, batch["cost_gt"]),
+            "plan": waypoint_loss(out.waypoints, batch["expert"]),
+        }
 
     def eval_style(self, model: PlanS, samples: list[WorldSample], style: tuple[float, float]) -> torch.Tensor:
         """The GRU code of a history driven with the style, at each scene's speed."""

@@ -1,5 +1,6 @@
 """The wote preset: an anchor-scoring host (WoTE on NAVSIM) whose anchors PLAN-S re-scores with a cost map,
 from three cost sources (learned, rule, residual)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,8 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.config import WoteConfig
 from model.calibration import get_calibration
+from model.config import WoteConfig
 from model.contract import COST_SOURCES
 from model.eval.figures import save_figure, show_map
 from model.eval.headline import headline, headline_goals
@@ -106,8 +107,11 @@ class WotePreset(Preset):
 
     def parts(self, model: PlanS) -> dict[str, nn.Module]:
         g = model.graphs
-        return {"style score (kinematic)": g["style"], "decoder (learned)": g["learned"],
-                "decoder (residual)": g["residual"]}
+        return {
+            "style score (kinematic)": g["style"],
+            "decoder (learned)": g["learned"],
+            "decoder (residual)": g["residual"],
+        }
 
 
 def scorer_outputs(model: PlanS, batch: Batch) -> dict[str, ScorerOutput]:

@@ -1,6 +1,7 @@
 """The synthetic host world: procedural scenes, their rasters and ground-truth cost maps, a frozen host
 encoder, expert plans and host scores. Synthetic by construction; see docs/world.md.
 It knows no preset: each preset builds its `World` with its own host planning inputs (model.presets)."""
+
 from __future__ import annotations
 
 from collections.abc import Callable

@@ -1,5 +1,6 @@
 """Ego kinematics: a history driven with a given style, the expert's plan (lane following, braking
 for what blocks the lane) and the host's own, partly obstacle-blind reference plan."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,7 +21,9 @@ def _unit_rms(rng: np.random.Generator, n: int) -> np.ndarray:
     return z / np.sqrt(np.mean(z * z))
 
 
-def ego_history(rng: np.random.Generator, style: np.ndarray, speed: float, length: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def ego_history(
+    rng: np.random.Generator, style: np.ndarray, speed: float, length: int, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
     """History (L, 5) of (x, y, psi, v, a), oldest first, ending at the origin with heading 0, whose kinematic
     style score is `style`; and the ego state (3,) = (speed, yaw rate, accel). The speed may be raised so v >= 0.5."""
     a = STYLE_ACCEL_SCALE * style[0] * _unit_rms(rng, length)  # rms(a) = 2 s_lon
@@ -34,7 +37,9 @@ def ego_history(rng: np.random.Generator, style: np.ndarray, speed: float, lengt
     dpsi = lat * dt / v_mid
     psi = np.concatenate([[0.0], np.cumsum(dpsi)])
     psi_mid = 0.5 * (psi[1:] + psi[:-1])
-    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(np.stack([v_mid * np.cos(psi_mid), v_mid * np.sin(psi_mid)], -1) * dt, 0)])
+    xy = np.concatenate(
+        [np.zeros((1, 2)), np.cumsum(np.stack([v_mid * np.cos(psi_mid), v_mid * np.sin(psi_mid)], -1) * dt, 0)]
+    )
     rot = -psi[-1]  # into the frame of the last pose
     rel = xy - xy[-1]
     x = rel[:, 0] * np.cos(rot) - rel[:, 1] * np.sin(rot)
@@ -87,7 +92,9 @@ def expert_trajectory(scene: Scene, horizon: int, dt: float) -> np.ndarray:
 
 def host_reference(rng: np.random.Generator, scene: Scene, expert: np.ndarray, dt: float) -> np.ndarray:
     """The host's own plan (T, 2): in P_BLIND of scenes it ignores obstacles; always a little off in speed and lateral."""
-    plan = lane_follow(scene, expert.shape[0], dt, brake_for_blockers=False) if rng.random() < P_BLIND else expert.copy()
+    plan = (
+        lane_follow(scene, expert.shape[0], dt, brake_for_blockers=False) if rng.random() < P_BLIND else expert.copy()
+    )
     plan[:, 0] *= rng.uniform(0.9, 1.1)
     plan[:, 1] += rng.normal(0.0, 0.3) * np.arange(1, len(plan) + 1) / len(plan)
     return plan

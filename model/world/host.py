@@ -2,6 +2,7 @@
 raster (and the host's predicted future occupancy) into C channels, and the host's planning inputs: the
 regression host's waypoint queries, the anchor host's vocabulary and native scores.
 Nothing here is trained; its weights depend only on the seed and the sizes, not on the grid resolution."""
+
 from __future__ import annotations
 
 import math
@@ -33,8 +34,12 @@ def blur_metric(x: torch.Tensor, sigma_m: float, cell_x: float, cell_y: float) -
     ch = x.shape[1]
     k_y, k_x = gaussian_kernel(sigma_m / cell_y).to(x), gaussian_kernel(sigma_m / cell_x).to(x)
     r_y, r_x = k_y.numel() // 2, k_x.numel() // 2
-    x = F.conv2d(F.pad(x, (r_y, r_y, 0, 0), mode="replicate"), k_y.view(1, 1, 1, -1).expand(ch, 1, 1, -1), groups=ch)  # along W
-    x = F.conv2d(F.pad(x, (0, 0, r_x, r_x), mode="replicate"), k_x.view(1, 1, -1, 1).expand(ch, 1, -1, 1), groups=ch)  # along H
+    x = F.conv2d(
+        F.pad(x, (r_y, r_y, 0, 0), mode="replicate"), k_y.view(1, 1, 1, -1).expand(ch, 1, 1, -1), groups=ch
+    )  # along W
+    x = F.conv2d(
+        F.pad(x, (0, 0, r_x, r_x), mode="replicate"), k_x.view(1, 1, -1, 1).expand(ch, 1, -1, 1), groups=ch
+    )  # along H
     return x
 
 
@@ -53,7 +58,10 @@ class HostEncoder:
         cfg = self.cfg
         onehot = F.one_hot(semantic.long(), NUM_CLASSES).permute(0, 3, 1, 2).float()  # (B, 8, Hs, Ws)
         size = (cfg.grid_h, cfg.grid_w)
-        x = torch.cat([F.interpolate(onehot, size=size, mode="area"), F.interpolate(occupancy.float(), size=size, mode="area")], dim=1)  # (B, 11, H, W)
+        x = torch.cat(
+            [F.interpolate(onehot, size=size, mode="area"), F.interpolate(occupancy.float(), size=size, mode="area")],
+            dim=1,
+        )  # (B, 11, H, W)
         feats = torch.cat([blur_metric(x, s, cfg.cell_x, cfg.cell_y) for s in BLUR_M], dim=1)  # (B, F, H, W)
         feats = feats + BEV_NOISE * torch.randn(feats.shape, generator=g)  # sensor noise, before the projection
         return torch.einsum("cf,bfhw->bchw", self.proj, feats)  # (B, C, H, W)
@@ -86,8 +94,10 @@ def load_anchors(cfg: WoteConfig, path: Path = ANCHOR_FILE) -> torch.Tensor:
     """The shipped anchor vocabulary (A, T, 2), checked against the config's A and T."""
     anchors = torch.from_numpy(np.load(path, allow_pickle=False)).float()
     if anchors.shape != (cfg.num_anchors, cfg.horizon, 2):
-        raise ValueError(f"{path}: anchors {tuple(anchors.shape)}, config needs ({cfg.num_anchors}, {cfg.horizon}, 2); "
-                         "rebuild with python -m model.anchors")
+        raise ValueError(
+            f"{path}: anchors {tuple(anchors.shape)}, config needs ({cfg.num_anchors}, {cfg.horizon}, 2); "
+            "rebuild with python -m model.anchors"
+        )
     return anchors
 
 

@@ -1,11 +1,12 @@
 """Rasters of a scene on a grid over the preset's extent: the 8-class semantic map, the host's predicted
 future occupancy, and the ground-truth 4-channel cost map (dynamic, offroad, static, drivability)."""
+
 from __future__ import annotations
 
 import numpy as np
 
 from model.config import PlanSConfig
-from model.world.scene import PEDESTRIAN, STATIC, VEHICLE, EGO_HALF, Scene, box_distance, lane_offset, on_road
+from model.world.scene import EGO_HALF, PEDESTRIAN, STATIC, VEHICLE, Scene, box_distance, lane_offset, on_road
 
 BACKGROUND, ROAD, WALKWAY, CENTERLINE, STATIC_OBJECT, VEHICLE_ID, PEDESTRIAN_ID, EGO_ID = range(8)
 SWEEP_S = 1.5  # s: the dynamic channel covers each agent's footprint over this horizon
@@ -25,7 +26,9 @@ def cell_points(cfg: PlanSConfig, h: int, w: int) -> tuple[np.ndarray, np.ndarra
 
 def safety_margin(speed: float, style: np.ndarray) -> float:
     """Dilation of agents' swept footprints: grows with ego speed, shrinks with aggressiveness mean(style)."""
-    return (MARGIN_BASE + MARGIN_PER_SPEED * speed) * (1.0 + 0.5 * MARGIN_STYLE_GAIN - MARGIN_STYLE_GAIN * float(np.mean(style)))
+    return (MARGIN_BASE + MARGIN_PER_SPEED * speed) * (
+        1.0 + 0.5 * MARGIN_STYLE_GAIN - MARGIN_STYLE_GAIN * float(np.mean(style))
+    )
 
 
 def _inside(scene: Scene, kinds: tuple[int, ...], x: np.ndarray, y: np.ndarray, t: float = 0.0) -> np.ndarray:
@@ -41,7 +44,9 @@ def semantic_raster(scene: Scene, cfg: PlanSConfig, h: int, w: int) -> np.ndarra
     x, y = cell_points(cfg, h, w)
     d = lane_offset(scene, x, y)
     sem = np.zeros((h, w), dtype=np.uint8)
-    walk = (d > scene.road_left) & (d < scene.road_left + scene.walk_width) | (d < scene.road_right) & (d > scene.road_right - scene.walk_width)
+    walk = (d > scene.road_left) & (d < scene.road_left + scene.walk_width) | (d < scene.road_right) & (
+        d > scene.road_right - scene.walk_width
+    )
     sem[walk] = WALKWAY
     sem[on_road(scene, x, y)] = ROAD
     half = max(CENTERLINE_HALF, 0.5 * (cfg.y_max - cfg.y_min) / w)
@@ -74,7 +79,9 @@ def cost_gt(scene: Scene, cfg: PlanSConfig, style: np.ndarray | None = None) -> 
     margin = safety_margin(scene.speed, scene.style if style is None else style)
     dynamic = agent_distance(scene, x, y) <= margin
     statics = scene.boxes[scene.boxes[:, 6] == STATIC]
-    static = (box_distance(statics, x, y) <= STATIC_MARGIN).any(axis=0) if len(statics) else np.zeros(x.shape, dtype=bool)
+    static = (
+        (box_distance(statics, x, y) <= STATIC_MARGIN).any(axis=0) if len(statics) else np.zeros(x.shape, dtype=bool)
+    )
     offroad = ~on_road(scene, x, y)
     drivable = np.abs(lane_offset(scene, x, y)) <= 0.5 * scene.lane_width - 0.5
     return np.stack([dynamic, offroad, static, drivable]).astype(np.float32)

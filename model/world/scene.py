@@ -1,5 +1,6 @@
 """Procedural driving scenes in the ego frame (x forward, y left, metres): a curved multi-lane road
 with walkways, static obstacles and moving agents. Pure geometry in numpy; rasters live in raster.py."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -64,13 +65,29 @@ def box_distance(boxes: np.ndarray, x: np.ndarray, y: np.ndarray, t0: float = 0.
     return np.hypot(du, dw)
 
 
-def _box(scene_k: float, x: float, offset: float, half: tuple[float, float], speed: float, kind: int, heading: float | None = None) -> list[float]:
+def _box(
+    scene_k: float,
+    x: float,
+    offset: float,
+    half: tuple[float, float],
+    speed: float,
+    kind: int,
+    heading: float | None = None,
+) -> list[float]:
     """A box at arc position x and lane offset, heading along the road unless given."""
     psi = np.arctan(scene_k * x) if heading is None else heading
     return [x, offset + 0.5 * scene_k * x * x, psi, half[0], half[1], speed, kind]
 
 
-def sample_boxes(rng: np.random.Generator, k: float, offsets: np.ndarray, lane_w: float, walk_w: float, speed: float, cfg: PlanSConfig) -> np.ndarray:
+def sample_boxes(
+    rng: np.random.Generator,
+    k: float,
+    offsets: np.ndarray,
+    lane_w: float,
+    walk_w: float,
+    speed: float,
+    cfg: PlanSConfig,
+) -> np.ndarray:
     """Parked cars, cones, barriers, vehicles and pedestrians, with the occasional blocker in the ego lane."""
     lo, hi = cfg.x_min, cfg.x_max
     right, left = offsets.min() - 0.5 * lane_w, offsets.max() + 0.5 * lane_w
@@ -88,9 +105,20 @@ def sample_boxes(rng: np.random.Generator, k: float, offsets: np.ndarray, lane_w
         boxes.append(_box(k, rng.uniform(8.0, 24.0), rng.uniform(-0.6, 0.6), half, 0.0, STATIC))
     for _ in range(rng.integers(1, 5)):  # traffic in the other lanes
         if len(others):
-            boxes.append(_box(k, rng.uniform(lo, hi), rng.choice(others) + rng.uniform(-0.3, 0.3), CAR_HALF, rng.uniform(0.0, 10.0), VEHICLE))
+            boxes.append(
+                _box(
+                    k,
+                    rng.uniform(lo, hi),
+                    rng.choice(others) + rng.uniform(-0.3, 0.3),
+                    CAR_HALF,
+                    rng.uniform(0.0, 10.0),
+                    VEHICLE,
+                )
+            )
     if rng.random() < P_LEAD:  # a slow vehicle ahead in the ego lane
-        boxes.append(_box(k, rng.uniform(8.0, 22.0), rng.uniform(-0.3, 0.3), CAR_HALF, rng.uniform(0.0, 0.6 * speed), VEHICLE))
+        boxes.append(
+            _box(k, rng.uniform(8.0, 22.0), rng.uniform(-0.3, 0.3), CAR_HALF, rng.uniform(0.0, 0.6 * speed), VEHICLE)
+        )
     for _ in range(rng.integers(0, 5)):  # pedestrians walking along the walkways
         side = right - 0.5 * walk_w if rng.random() < 0.5 else left + 0.5 * walk_w
         direction = 0.0 if rng.random() < 0.5 else np.pi
@@ -99,7 +127,17 @@ def sample_boxes(rng: np.random.Generator, k: float, offsets: np.ndarray, lane_w
     if rng.random() < P_CROSSING:  # a pedestrian crossing ahead, from one walkway to the other
         from_right = rng.random() < 0.5
         start = (right - 0.3 if from_right else left + 0.3) - rng.uniform(0.0, 2.0) * (1 if from_right else -1)
-        boxes.append(_box(k, rng.uniform(8.0, 25.0), start, PED_HALF, rng.uniform(1.0, 1.6), PEDESTRIAN, np.pi / 2 if from_right else -np.pi / 2))
+        boxes.append(
+            _box(
+                k,
+                rng.uniform(8.0, 25.0),
+                start,
+                PED_HALF,
+                rng.uniform(1.0, 1.6),
+                PEDESTRIAN,
+                np.pi / 2 if from_right else -np.pi / 2,
+            )
+        )
     arr = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     near_ego = box_distance(arr, np.zeros(1), np.zeros(1))[:, 0] < EGO_HALF[0] + 1.0
     return arr[~near_ego]
@@ -113,7 +151,9 @@ def sample_scene(rng: np.random.Generator, cfg: PlanSConfig, speed: float, style
     offsets = (np.arange(n_lanes) - rng.integers(0, n_lanes)) * lane_w
     walk_w = rng.uniform(1.5, 3.0)
     boxes = sample_boxes(rng, k, offsets.astype(np.float64), lane_w, walk_w, speed, cfg)
-    return Scene(k, lane_w, offsets.astype(np.float64), walk_w, boxes, float(speed), np.asarray(style, dtype=np.float64))
+    return Scene(
+        k, lane_w, offsets.astype(np.float64), walk_w, boxes, float(speed), np.asarray(style, dtype=np.float64)
+    )
 
 
 def collisions(scene: Scene, traj: np.ndarray, dt: float, radius: float = EGO_HALF[1] + 0.1) -> np.ndarray:

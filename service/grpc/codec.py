@@ -4,6 +4,7 @@ Each input becomes the JSON header entry the HTTP decoder reads, its raw bytes t
 both protocols accept and refuse alike and name the same fields. Parameters arrive as InferParameter values;
 `outputs` (a list over HTTP) is a comma-separated string here, or the request's requested outputs.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -45,8 +46,12 @@ def decode(request: Any, raws: list[memoryview], max_bytes: int, lease: Lease) -
     used = 0
     for i, tensor in enumerate(request.inputs):
         params = _parameters(tensor.parameters)
-        spec: dict[str, Any] = {"name": tensor.name, "datatype": tensor.datatype, "shape": list(tensor.shape),
-                                "parameters": params}
+        spec: dict[str, Any] = {
+            "name": tensor.name,
+            "datatype": tensor.datatype,
+            "shape": list(tensor.shape),
+            "parameters": params,
+        }
         tail = memoryview(b"")
         if "shared_memory_region" not in params and raws:  # raw contents: one per input not in shared memory
             if used >= len(raws):
@@ -87,8 +92,9 @@ def _set(param: Any, value: object) -> None:
         param.string_param = str(value)
 
 
-def encode(model: str, request: kserve.InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float],
-           lease: Lease) -> bytes:
+def encode(
+    model: str, request: kserve.InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float], lease: Lease
+) -> bytes:
     """The serialized ModelInferResponse: raw outputs first (in order), outputs placed in shared memory after them."""
     reply = ModelInferResponse(model_name=model, model_version="1", id=request.id or "")
     for key, value in timing.items():

@@ -3,6 +3,7 @@
 A private pool, not protobuf's default one: tritonclient registers its own `inference.*` messages there,
 and a process holding both (a test, a benchmark driving us with tritonclient) must not see a clash.
 """
+
 from __future__ import annotations
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory

@@ -3,6 +3,7 @@
 The service builds its message classes from the committed descriptor in a private pool (`messages.py`), so it needs
 no protoc at run time and its `inference.*` names never clash with tritonclient's copy in the default pool.
 """
+
 from __future__ import annotations
 
 import sys
@@ -33,7 +34,7 @@ def compile_proto(proto: Path = PROTO) -> bytes:
 
 def render(serialized: bytes) -> str:
     """The descriptor module's source: the serialized bytes, wrapped."""
-    lines = [f"    {serialized[i:i + CHUNK]!r}\n" for i in range(0, len(serialized), CHUNK)]
+    lines = [f"    {serialized[i : i + CHUNK]!r}\n" for i in range(0, len(serialized), CHUNK)]
     return HEADER + "\nSERIALIZED = (\n" + "".join(lines) + ")\n"
 
 

@@ -4,14 +4,16 @@ Every RPC goes through the same runtime the HTTP routes use (engines, batcher, m
 token, limits), and an ApiError leaves as the gRPC code of its status with the same message. ModelInfer reads
 and writes its tensors as raw bytes without protobuf's copies (`wire.py`); the other RPCs use plain messages.
 """
+
 from __future__ import annotations
 
 import asyncio
 import functools
 import hmac
 import logging
+from collections.abc import Awaitable, Callable
 from importlib.metadata import version
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import grpc
 
@@ -105,9 +107,12 @@ class Servicer:
         """Every input any cost source takes and every output, as the HTTP metadata lists them."""
         api = self.runtime.served(request.name).api
         return message("ModelMetadataResponse")(
-            name=request.name, versions=["1"], platform="onnxruntime_onnx",
+            name=request.name,
+            versions=["1"],
+            platform="onnxruntime_onnx",
             inputs=[kserve.tensor_metadata(s) for s in api.input_specs().values()],
-            outputs=[kserve.tensor_metadata(s) for s in api.output_specs().values()])
+            outputs=[kserve.tensor_metadata(s) for s in api.output_specs().values()],
+        )
 
     # -- inference -----------------------------------------------------------------------------------
     @guarded(authorized=True)
@@ -155,8 +160,17 @@ class Servicer:
 
 
 RAW_METHODS = ("ModelInfer",)  # bytes in, bytes out: wire.py does the (de)serializing
-METHODS = ("ServerLive", "ServerReady", "ModelReady", "ServerMetadata", "ModelMetadata", "ModelInfer",
-           "SystemSharedMemoryStatus", "SystemSharedMemoryRegister", "SystemSharedMemoryUnregister")
+METHODS = (
+    "ServerLive",
+    "ServerReady",
+    "ModelReady",
+    "ServerMetadata",
+    "ModelMetadata",
+    "ModelInfer",
+    "SystemSharedMemoryStatus",
+    "SystemSharedMemoryRegister",
+    "SystemSharedMemoryUnregister",
+)
 
 
 def handlers(servicer: Servicer) -> grpc.GenericRpcHandler:
@@ -164,8 +178,11 @@ def handlers(servicer: Servicer) -> grpc.GenericRpcHandler:
     table = {}
     for name in METHODS:
         request, response = rpc_types(name)
-        coder = {} if name in RAW_METHODS else {"request_deserializer": request.FromString,
-                                                "response_serializer": response.SerializeToString}
+        coder = (
+            {}
+            if name in RAW_METHODS
+            else {"request_deserializer": request.FromString, "response_serializer": response.SerializeToString}
+        )
         table[name] = grpc.unary_unary_rpc_method_handler(getattr(servicer, name), **coder)
     return grpc.method_handlers_generic_handler(SERVICE, table)
 

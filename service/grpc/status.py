@@ -1,4 +1,5 @@
 """Our HTTP statuses as gRPC codes, so that an error means the same on both protocols."""
+
 from __future__ import annotations
 
 import grpc

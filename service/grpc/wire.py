@@ -5,6 +5,7 @@ copy every `raw_output_contents` entry twice. So the request is split before par
 go to protobuf, the raw tensors stay memoryviews into the received message. The response is the metadata
 message serialized by protobuf followed by the raw outputs framed by hand, joined once (as the HTTP route does).
 """
+
 from __future__ import annotations
 
 from service.errors import bad_request

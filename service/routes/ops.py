@@ -1,11 +1,12 @@
 """Operations: Prometheus `/metrics`, the `/v1/stats` summary, and a model list."""
+
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from service.openapi import errors
 from service.deps import RuntimeDep
+from service.openapi import errors
 
 router = APIRouter(tags=["ops"])
 
@@ -26,4 +27,9 @@ async def stats(runtime: RuntimeDep) -> dict[str, dict[str, float | int | str]]:
 @router.get("/v1/models", responses=errors(503))
 async def models(runtime: RuntimeDep) -> dict[str, object]:
     """The served models, their cost sources and whether the server is ready."""
-    return {"ready": runtime.ready, "models": {n: {"cost_sources": list(s.api.sources), "provider": s.api.provider} for n, s in runtime.models.items()}}
+    return {
+        "ready": runtime.ready,
+        "models": {
+            n: {"cost_sources": list(s.api.sources), "provider": s.api.provider} for n, s in runtime.models.items()
+        },
+    }

@@ -1,6 +1,7 @@
 """The V2 system shared-memory routes (Triton's extension), so that tritonclient's register, unregister
 and status calls work unchanged. Behind the API token, and behind `PLANS_SHM_TOKEN` (header `Plans-Shm-Token`)
 when set, as Triton's `--http-restricted-api`; 400 unless `PLANS_SHARED_MEMORY=true`."""
+
 from __future__ import annotations
 
 import hmac
@@ -9,8 +10,8 @@ import json
 from fastapi import APIRouter, Depends, Request, Response
 
 from service.deps import Authorized, RuntimeDep, read_body
-from service.openapi import errors
 from service.errors import ApiError, bad_request
+from service.openapi import errors
 from service.runtime import Runtime
 from service.shm import DISABLED, Registry
 

@@ -1,4 +1,5 @@
 """Bench fixtures: the tiny wote preset exported once per session (cached under runs/bench/models)."""
+
 from __future__ import annotations
 
 import shutil

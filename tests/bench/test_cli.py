@@ -1,5 +1,6 @@
 """`plans-bench`: each subcommand's command line builds the options its module's own dataclass defaults
 describe, bad input names the option, and a subcommand imports only what it needs."""
+
 from __future__ import annotations
 
 import subprocess
@@ -53,9 +54,12 @@ def test_every_subcommand_declares_each_shared_option_with_the_one_definition():
 
 
 def test_targets_runs_without_importing_torch_or_onnxruntime(tmp_path):
-    code = ("import sys; from bench.__main__ import main; main(['targets', '--out', sys.argv[1]]); "
-            "assert not {'torch', 'onnxruntime'} & set(sys.modules), sorted(sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=60)
+    code = (
+        "import sys; from bench.__main__ import main; main(['targets', '--out', sys.argv[1]]); "
+        "assert not {'torch', 'onnxruntime'} & set(sys.modules), sorted(sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert (tmp_path / "README.md").read_text().startswith("# Benchmark results")

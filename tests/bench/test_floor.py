@@ -1,4 +1,5 @@
 """FLOP and byte counts of a graph against hand counts and torch's own FlopCounterMode."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,10 +26,16 @@ def handmade_graph(path) -> None:
         helper.make_node("MatMul", ["a", "m"], ["b"]),
         helper.make_node("Einsum", ["b", "e"], ["c"], equation="bij,jk->bik"),
     ]
-    graph = helper.make_graph(nodes, "handmade", [
-        helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8]),
-        helper.make_tensor_value_info("a", TensorProto.FLOAT, [1, 3, 4]),
-    ], [helper.make_tensor_value_info(n, TensorProto.FLOAT, None) for n in ("y", "z", "c")], [w, g, h, m, e])
+    graph = helper.make_graph(
+        nodes,
+        "handmade",
+        [
+            helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8]),
+            helper.make_tensor_value_info("a", TensorProto.FLOAT, [1, 3, 4]),
+        ],
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, None) for n in ("y", "z", "c")],
+        [w, g, h, m, e],
+    )
     onnx.save_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(path))
 
 

@@ -1,4 +1,5 @@
 """The timing loop stays inside its budget in count and time."""
+
 from __future__ import annotations
 
 import time

@@ -1,4 +1,5 @@
 """The bench's request bodies decode, with the service's own parsers, to the arrays they were built from."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """The deployment tests run on the tiny exported presets of tests/conftest.py (one export, cached by source hash)."""
+
 from __future__ import annotations
 
 from pathlib import Path

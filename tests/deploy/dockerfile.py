@@ -1,4 +1,5 @@
 """A small reader of our Dockerfile: its instructions by stage, continuation lines joined."""
+
 from __future__ import annotations
 
 import importlib.util

@@ -4,6 +4,7 @@ Starts a local Ray instance, deploys deploy/ray/serve_app.py with two replicas, 
 predictions through Ray's HTTP proxy on 127.0.0.1 and checks each against a direct engine run.
 Exits non-zero with the reason on any failure. Usage: ray_serve_check.py MODEL_DIR
 """
+
 from __future__ import annotations
 
 import os
@@ -18,7 +19,9 @@ ROOT = Path(__file__).resolve().parents[2]
 os.environ |= {
     "RAY_USAGE_STATS_ENABLED": "0",  # no usage report
     "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # a single-node instance: every Ray process uses 127.0.0.1
-    "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),  # replicas import deploy.ray
+    "PYTHONPATH": os.pathsep.join(
+        filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])
+    ),  # replicas import deploy.ray
 }
 sys.path.insert(0, str(ROOT))
 
@@ -50,15 +53,25 @@ def wait_ready(url: str) -> None:
 
 def random_feeds(engine: Engine, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Random float inputs (zeros elsewhere) of the graph's shapes; lam = 0.5."""
-    feeds = {k: rng.standard_normal(v.shape).astype(v.dtype) if v.dtype.kind == "f" else v for k, v in engine.example_feeds(batch).items()}
+    feeds = {
+        k: rng.standard_normal(v.shape).astype(v.dtype) if v.dtype.kind == "f" else v
+        for k, v in engine.example_feeds(batch).items()
+    }
     return feeds | {"lam": np.full(batch, 0.5, np.float32)}
 
 
 def check(model_dir: Path) -> None:
     url = f"http://127.0.0.1:{PORT}"
     serve.start(http_options={"host": "127.0.0.1", "port": PORT})
-    args = {"model_dir": str(model_dir), "models": "wote", "providers": "CPUExecutionProvider", "threads": "1",
-            "num_replicas": "2", "num_gpus": "0", "num_cpus": "0.5"}
+    args = {
+        "model_dir": str(model_dir),
+        "models": "wote",
+        "providers": "CPUExecutionProvider",
+        "threads": "1",
+        "num_replicas": "2",
+        "num_gpus": "0",
+        "num_cpus": "0.5",
+    }
     serve.run(build(args), name="plans", route_prefix="/", blocking=False)
     wait_ready(url)
     states = serve.status().applications["plans"].deployments["plans"].replica_states
@@ -68,19 +81,32 @@ def check(model_dir: Path) -> None:
     rng = np.random.default_rng(0)
     requests = [random_feeds(engine, 1 + i % 3, rng) for i in range(REQUESTS)]
     with ThreadPoolExecutor(4) as pool:
-        answers = list(pool.map(lambda f: Client(url).predict("wote", **{k: v for k, v in f.items() if k != "lam"}, lam=0.5), requests))
+        answers = list(
+            pool.map(
+                lambda f: Client(url).predict("wote", **{k: v for k, v in f.items() if k != "lam"}, lam=0.5), requests
+            )
+        )
     for feeds, got in zip(requests, answers):
         want = engine.run(feeds)
         for name in ("anchor_cost", "fused_scores", "best_anchor"):
             np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6, err_msg=name)
-    status = httpx.post(f"{url}/v1/models/nope/predict", content=b"{}", headers={"Content-Type": "application/json"}).status_code
+    status = httpx.post(
+        f"{url}/v1/models/nope/predict", content=b"{}", headers={"Content-Type": "application/json"}
+    ).status_code
     assert status == 404, status
     print(f"ok: {REQUESTS} requests answered by {states}")
 
 
 def main(model_dir: Path) -> None:
     temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's unix sockets need a short path
-    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, object_store_memory=100 << 20, _node_ip_address="127.0.0.1", _temp_dir=temp)
+    ray.init(
+        num_cpus=2,
+        num_gpus=0,
+        include_dashboard=False,
+        object_store_memory=100 << 20,
+        _node_ip_address="127.0.0.1",
+        _temp_dir=temp,
+    )
     try:
         check(model_dir)
     finally:

@@ -1,4 +1,5 @@
 """deploy/compose.yaml and Prometheus: they parse, and the service, scrape target and GPU are wired."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -44,7 +45,9 @@ def gpu_devices(service: dict) -> list[dict]:
 def test_service_reserves_a_gpu_and_builds_the_top_level_dockerfile() -> None:
     plans = load("compose.yaml")["services"]["plans"]
     assert [d["driver"] for d in gpu_devices(plans)] == ["nvidia"]
-    assert (DEPLOY / plans["build"]["context"] / plans["build"]["dockerfile"]).resolve() == (DEPLOY.parent / "Dockerfile")
+    assert (DEPLOY / plans["build"]["context"] / plans["build"]["dockerfile"]).resolve() == (
+        DEPLOY.parent / "Dockerfile"
+    )
     assert plans["init"] is True  # a PID 1 that reaps and forwards SIGTERM to uvicorn
     assert "8000:8000" in plans["ports"]
 

@@ -1,4 +1,5 @@
 """The Grafana dashboard: valid JSON on the provisioned datasource, querying metrics the service exports."""
+
 from __future__ import annotations
 
 import json
@@ -29,9 +30,16 @@ def queries(dash: dict) -> list[str]:
 
 def exported(client: TestClient) -> dict[str, set[str]]:
     """Sample names -> label names in the service's /metrics after one good and one bad request."""
-    body = msgpack.packb({"inputs": {k: codec.encode_tensor(v, codec.MSGPACK) for k, v in make_inputs(TINY["wote"]).items()}})
-    assert client.post("/v1/models/wote/predict", content=body, headers={"Content-Type": codec.MSGPACK}).status_code == 200
-    assert client.post("/v1/models/wote/predict", content=b"\xc1", headers={"Content-Type": codec.MSGPACK}).status_code == 400
+    body = msgpack.packb(
+        {"inputs": {k: codec.encode_tensor(v, codec.MSGPACK) for k, v in make_inputs(TINY["wote"]).items()}}
+    )
+    assert (
+        client.post("/v1/models/wote/predict", content=body, headers={"Content-Type": codec.MSGPACK}).status_code == 200
+    )
+    assert (
+        client.post("/v1/models/wote/predict", content=b"\xc1", headers={"Content-Type": codec.MSGPACK}).status_code
+        == 400
+    )
     text = client.get("/metrics").text
     names: dict[str, set[str]] = {}
     for family in text_string_to_metric_families(text):
@@ -47,7 +55,9 @@ def test_panels_cover_latency_fps_batch_size_errors_on_the_provisioned_datasourc
     for topic in ("latency", "fps", "batch size", "errors"):
         assert topic in titles, topic
     for p in dash["panels"]:
-        assert p["datasource"]["uid"] == source["uid"] and all(t["datasource"]["uid"] == source["uid"] for t in p["targets"])
+        assert p["datasource"]["uid"] == source["uid"] and all(
+            t["datasource"]["uid"] == source["uid"] for t in p["targets"]
+        )
     ids = [p["id"] for p in dash["panels"]]
     assert len(set(ids)) == len(ids)
 
@@ -60,6 +70,8 @@ def test_every_query_names_metrics_and_labels_the_service_exports(client: TestCl
         assert metrics, expr
         for m in metrics:
             assert m in names, f"{m} (in {expr}) is not exported; have {sorted(names)}"
-        labels = set(re.findall(r"(\w+)\s*(?:=~|!~|!=|=)", expr)) | {w for g in re.findall(r"by \(([^)]*)\)", expr) for w in re.findall(r"\w+", g)}
+        labels = set(re.findall(r"(\w+)\s*(?:=~|!~|!=|=)", expr)) | {
+            w for g in re.findall(r"by \(([^)]*)\)", expr) for w in re.findall(r"\w+", g)
+        }
         known = set().union(*(names[m] for m in metrics))
         assert labels <= known, f"{expr}: labels {labels - known} not on {metrics}"

@@ -1,4 +1,5 @@
 """The Dockerfile: hadolint finds nothing unexplained, and its stages, ports, user and context agree."""
+
 from __future__ import annotations
 
 import json
@@ -22,7 +23,12 @@ HADOLINT = shutil.which("hadolint", path=str(Path(sys.executable).parent)) or sh
 
 def hadolint(*flags: str) -> list[dict]:
     """Findings of every severity (style and info included) as hadolint's JSON."""
-    out = subprocess.run([HADOLINT, "--no-fail", "-t", "style", "-f", "json", *flags, str(df.DOCKERFILE)], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [HADOLINT, "--no-fail", "-t", "style", "-f", "json", *flags, str(df.DOCKERFILE)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout or "[]")
 
@@ -38,7 +44,9 @@ def test_every_ignore_pragma_is_explained_and_still_needed() -> None:
     pragmas = {}
     for n, line in enumerate(lines, 1):
         if m := re.match(r"#\s*hadolint ignore=([\w,]+)$", line.strip()):
-            assert lines[n - 2].startswith("#") and "hadolint" not in lines[n - 2], f"line {n}: say why above the pragma"
+            assert lines[n - 2].startswith("#") and "hadolint" not in lines[n - 2], (
+                f"line {n}: say why above the pragma"
+            )
             pragmas[n + 1] = set(m[1].split(","))  # a pragma covers the next line
     assert findings == {(line, code) for line, codes in pragmas.items() for code in codes}
 
@@ -103,12 +111,26 @@ def sent_to_docker(path: str, rules: list[str]) -> bool:
 
 
 def test_dockerignore_sends_every_copied_file_and_nothing_else() -> None:
-    rules = [r.strip() for r in (ROOT / ".dockerignore").read_text().splitlines() if r.strip() and not r.startswith("#")]
-    tracked = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    rules = [
+        r.strip() for r in (ROOT / ".dockerignore").read_text().splitlines() if r.strip() and not r.startswith("#")
+    ]
+    tracked = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
     for src in df.copy_sources():
         files = [f for f in tracked if f == src or f.startswith(src)]
         assert files, f"COPY {src}: nothing of it is committed"
         assert all(sent_to_docker(f, rules) for f in files), src
     assert not sent_to_docker("service/__pycache__/app.cpython-312.pyc", rules)
-    for outside in (".venv/bin/python", "tests/deploy/test_dockerfile.py", ".git/HEAD", "deploy/k8s/deployment.yaml", "bench/__main__.py"):
+    for outside in (
+        ".venv/bin/python",
+        "tests/deploy/test_dockerfile.py",
+        ".git/HEAD",
+        "deploy/k8s/deployment.yaml",
+        "bench/__main__.py",
+    ):
         assert not sent_to_docker(outside, rules)

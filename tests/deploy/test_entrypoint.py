@@ -4,6 +4,7 @@ The command, its arguments and its environment are read from the Dockerfile's ru
 as the CPU image), with only the host, port and model dir changed; torch and the other training-only
 packages and the parts of our packages that the image does not copy are made unimportable.
 """
+
 from __future__ import annotations
 
 import os
@@ -27,28 +28,39 @@ from tests.helpers.net import free_port
 
 def absent_from_image() -> set[str]:
     """Modules the runtime image lacks: the training-only pins, and our packages or modules it does not copy."""
-    include = tomllib.loads((df.ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
-    sources = [src.rstrip("/") for i in df.stage("runtime") if i.keyword == "COPY" and "--from=" not in i.args for src in i.args.split()[:-1]]
+    include = tomllib.loads((df.ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"][
+        "include"
+    ]
+    sources = [
+        src.rstrip("/")
+        for i in df.stage("runtime")
+        if i.keyword == "COPY" and "--from=" not in i.args
+        for src in i.args.split()[:-1]
+    ]
     absent = set(df.load_script("runtime_requirements").TRAINING_ONLY)
     for package in (p.rstrip("*") for p in include):
         files = [s for s in sources if s.split("/")[0] == package]
         if package in files:  # the whole package is copied
             continue
         shipped = {Path(f).stem for f in files}
-        absent |= {f"{package}.{m.stem}" for m in (df.ROOT / package).glob("*.py") if m.stem not in shipped} if files else {package}
+        absent |= (
+            {f"{package}.{m.stem}" for m in (df.ROOT / package).glob("*.py") if m.stem not in shipped}
+            if files
+            else {package}
+        )
     return absent
 
 
 BIN = Path(sys.executable).parent
 READY_TIMEOUT_S = 90.0
-BLOCKER = '''
+BLOCKER = """
 import importlib.abc, sys
 class Blocked(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name in ABSENT or name.split(".")[0] in ABSENT:
             raise ImportError(f"{name} is not in the serving image")
 sys.meta_path.insert(0, Blocked())
-'''
+"""
 
 
 def container_command(port: int) -> list[str]:
@@ -63,7 +75,10 @@ def container_command(port: int) -> list[str]:
 def healthcheck(port: int) -> int:
     """The Dockerfile's HEALTHCHECK command against `port`; its exit status."""
     probe = {i.keyword: i for i in df.stage("runtime")}["HEALTHCHECK"].exec_form()
-    argv = [sys.executable if probe[0] == "python3" else probe[0], *(a.replace(":8000/", f":{port}/") for a in probe[1:])]
+    argv = [
+        sys.executable if probe[0] == "python3" else probe[0],
+        *(a.replace(":8000/", f":{port}/") for a in probe[1:]),
+    ]
     return subprocess.run(argv, capture_output=True, timeout=30).returncode
 
 
@@ -91,7 +106,10 @@ def wait_ready(proc: subprocess.Popen, url: str, log: Path) -> None:
 
 def random_feeds(engine: Engine, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Random inputs of the graph's own shapes (batch 1); lam = 1, the wire default."""
-    feeds = {k: rng.standard_normal(v.shape).astype(v.dtype) if v.dtype.kind == "f" else v for k, v in engine.example_feeds().items()}
+    feeds = {
+        k: rng.standard_normal(v.shape).astype(v.dtype) if v.dtype.kind == "f" else v
+        for k, v in engine.example_feeds().items()
+    }
     feeds["lam"] = np.ones(1, np.float32)
     return feeds
 
@@ -103,12 +121,20 @@ def inflight(url: str) -> float:
     return 0.0
 
 
-def test_container_command_serves_passes_healthcheck_and_drains_on_sigterm(tiny_model_dir: Path, tmp_path: Path) -> None:
+def test_container_command_serves_passes_healthcheck_and_drains_on_sigterm(
+    tiny_model_dir: Path, tmp_path: Path
+) -> None:
     (tmp_path / "sitecustomize.py").write_text(f"ABSENT = {sorted(absent_from_image())!r}\n" + BLOCKER)
     port, log = free_port(), tmp_path / "serve.log"
     url = f"http://127.0.0.1:{port}"
     with log.open("w") as out:
-        proc = subprocess.Popen(container_command(port), env=container_env(tiny_model_dir, tmp_path), cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            container_command(port),
+            env=container_env(tiny_model_dir, tmp_path),
+            cwd=tmp_path,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
     try:
         wait_ready(proc, url, log)
         assert healthcheck(port) == 0

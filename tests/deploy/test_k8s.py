@@ -1,4 +1,5 @@
 """deploy/k8s: every manifest against the Kubernetes OpenAPI schemas, and the wiring between them."""
+
 from __future__ import annotations
 
 import copy
@@ -64,7 +65,10 @@ def test_selectors_ports_and_targets_agree() -> None:
     ports = {p["name"]: p["containerPort"] for p in container(res)["ports"]}
     svc_ports = {p["name"]: p for p in res["Service"]["spec"]["ports"]}
     assert all(p["targetPort"] in ports for p in svc_ports.values())
-    assert ports[svc_ports["http"]["targetPort"]] == 8000 and ports[svc_ports["grpc"]["targetPort"]] == Settings.model_fields["grpc_port"].default
+    assert (
+        ports[svc_ports["http"]["targetPort"]] == 8000
+        and ports[svc_ports["grpc"]["targetPort"]] == Settings.model_fields["grpc_port"].default
+    )
     target = res["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]
     assert (target["kind"], target["name"]) == ("Deployment", res["Deployment"]["metadata"]["name"])
     assert container(res)["envFrom"][0]["configMapRef"]["name"] == res["ConfigMap"]["metadata"]["name"]

@@ -1,4 +1,5 @@
 """deploy/ray: the serve config validates against Ray's schema; the app runs as two replicas behind Ray's proxy."""
+
 from __future__ import annotations
 
 import subprocess

@@ -1,4 +1,5 @@
 """deploy/triton/README.md agrees with the repository that `plans-export --triton-repo` writes."""
+
 from __future__ import annotations
 
 import re
@@ -48,4 +49,6 @@ def test_client_example_uses_the_inputs_and_outputs_of_its_model(repo: Path) -> 
     assert re.findall(r'tensor\("(\w+)"', code) == config_names(config, "input")
     (outputs,) = re.findall(r"for n in \(([^)]*)\)", code)
     assert set(re.findall(r'"(\w+)"', outputs)) <= set(config_names(config, "output"))
-    assert "reshape: { shape: [ ] }" in config and 'tensor("lam", np.ones((B, 1)' in code  # (B,) graph input sent as (B, 1)
+    assert (
+        "reshape: { shape: [ ] }" in config and 'tensor("lam", np.ones((B, 1)' in code
+    )  # (B,) graph input sent as (B, 1)

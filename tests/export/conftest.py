@@ -1,4 +1,5 @@
 """Export fixtures: tiny random-init checkpoints of both presets, exported once per session by `plans-export`."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -32,7 +33,15 @@ class Exported:
 def exported(tmp_path_factory: pytest.TempPathFactory) -> Exported:
     root = tmp_path_factory.mktemp("export")
     ckpts = {p: write_checkpoint(p, root / "weights" / f"{p}.safetensors", seed=i) for i, p in enumerate(SMALL)}
-    main(["--weights-dir", str(root / "weights"), "--out", str(root / "onnx"), "--fp16",
-          "--triton-repo", str(root / "triton")])
+    main(
+        [
+            "--weights-dir",
+            str(root / "weights"),
+            "--out",
+            str(root / "onnx"),
+            "--fp16",
+            "--triton-repo",
+            str(root / "triton"),
+        ]
+    )
     return Exported(root / "onnx", root / "triton", ckpts)
-

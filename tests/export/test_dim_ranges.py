@@ -1,4 +1,5 @@
 """A graph exported with other dynamic ranges carries them in its metadata, and the service enforces them."""
+
 from __future__ import annotations
 
 import shutil

@@ -1,4 +1,5 @@
 """plans-export output: contract names and dynamic axes, parity with torch, metadata, fp16 and optimised variants."""
+
 from __future__ import annotations
 
 import json
@@ -15,11 +16,13 @@ from export.onnx_export import canonical_dims, output_names
 from export.variants import FP32_OPS
 from export.verify import ParityError, decisive_agreement, parity, relative_error
 from model.contract import CONTRACT_VERSION, DIM_RANGES, META_COST_SOURCES, META_DIM_RANGES, SOURCE_GRAPHS
-from model.presets import PlanS
 from model.manifest import read_manifest, sha256_file
+from model.presets import PlanS
 from tests.helpers.checkpoints import SMALL
 
-GRAPHS = [("wote", g) for g in ("style", "learned", "rule", "residual")] + [("resworld", g) for g in ("style", "coupler")]
+GRAPHS = [("wote", g) for g in ("style", "learned", "rule", "residual")] + [
+    ("resworld", g) for g in ("style", "coupler")
+]
 VARIANTS = {"fp32": "{g}.onnx", "opt": "{g}.opt.onnx", "fp16": "{g}.fp16.onnx"}
 
 
@@ -50,7 +53,9 @@ def test_graph_names_and_dynamic_axes_follow_the_contract(exported, preset, grap
 @pytest.mark.parametrize("variant", list(VARIANTS))
 @pytest.mark.parametrize("preset,graph", GRAPHS)
 def test_onnxruntime_matches_torch_at_batch_1_and_4_and_two_anchor_counts(exported, preset, graph, variant):
-    report = parity(exported.model(preset), graph, exported.preset_dir(preset) / VARIANTS[variant].format(g=graph), variant)
+    report = parity(
+        exported.model(preset), graph, exported.preset_dir(preset) / VARIANTS[variant].format(g=graph), variant
+    )
     assert report.errors and report.anchors_mismatched == 0
     if graph in ("learned", "rule", "residual"):
         assert report.anchors_compared > 0  # some samples were decisive, so best_anchor was really compared
@@ -81,7 +86,9 @@ def test_every_file_carries_preset_config_contract_checkpoint_and_tool_metadata(
     digest = sha256_file(exported.checkpoints[preset])
     cfg = exported.model(preset).cfg
     for variant, pattern in VARIANTS.items():
-        meta = {p.key: p.value for p in onnx.load(str(exported.preset_dir(preset) / pattern.format(g=graph))).metadata_props}
+        meta = {
+            p.key: p.value for p in onnx.load(str(exported.preset_dir(preset) / pattern.format(g=graph))).metadata_props
+        }
         assert meta["preset"] == preset and meta["graph"] == graph and meta["variant"] == variant
         assert json.loads(meta["config"]) == json.loads(cfg.to_json())
         assert meta["contract_version"] == CONTRACT_VERSION
@@ -105,7 +112,11 @@ def test_fp16_keeps_wire_dtypes_and_runs_grid_sample_in_fp32(exported, preset, g
     full, half = onnx.load(str(d / f"{graph}.onnx")), onnx.load(str(d / f"{graph}.fp16.onnx"))
     wire = lambda m: [(v.name, v.type.tensor_type.elem_type, dims(v)) for v in [*m.graph.input, *m.graph.output]]  # noqa: E731
     assert wire(half) == wire(full)
-    weights = [t for t in half.graph.initializer if t.dims and np.prod(t.dims) > 1 and t.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16)]
+    weights = [
+        t
+        for t in half.graph.initializer
+        if t.dims and np.prod(t.dims) > 1 and t.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16)
+    ]
     if weights:  # learned graphs: the weights are stored in half precision
         assert any(t.data_type == TensorProto.FLOAT16 for t in weights)
     inferred = onnx.shape_inference.infer_shapes(half)

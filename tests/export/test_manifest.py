@@ -1,4 +1,5 @@
 """The manifest: every file with its sha256; missing, truncated and altered files named; staleness."""
+
 from __future__ import annotations
 
 import hashlib
@@ -76,5 +77,7 @@ def test_is_current_only_for_the_same_checkpoint_and_intact_files(exported, copy
 
 def test_contract_and_manifest_import_with_torch_onnx_and_onnxruntime_blocked():
     """The service reads both at startup and has none of these: a None entry in sys.modules makes `import` fail."""
-    code = "import sys; sys.modules.update(torch=None, onnx=None, onnxruntime=None); import model.contract, model.manifest"
+    code = (
+        "import sys; sys.modules.update(torch=None, onnx=None, onnxruntime=None); import model.contract, model.manifest"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)

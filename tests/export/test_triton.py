@@ -1,4 +1,5 @@
 """The Triton model repository: every config.pbtxt parses into Triton's own ModelConfig and matches its ONNX graph."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -11,8 +12,14 @@ from google.protobuf import text_format
 
 from export.triton import model_name
 
-GRAPHS = [("wote", g) for g in ("style", "learned", "rule", "residual")] + [("resworld", g) for g in ("style", "coupler")]
-TYPES = {onnx.TensorProto.FLOAT: "TYPE_FP32", onnx.TensorProto.UINT8: "TYPE_UINT8", onnx.TensorProto.INT64: "TYPE_INT64"}
+GRAPHS = [("wote", g) for g in ("style", "learned", "rule", "residual")] + [
+    ("resworld", g) for g in ("style", "coupler")
+]
+TYPES = {
+    onnx.TensorProto.FLOAT: "TYPE_FP32",
+    onnx.TensorProto.UINT8: "TYPE_UINT8",
+    onnx.TensorProto.INT64: "TYPE_INT64",
+}
 
 
 def model_config_pb2():
@@ -57,7 +64,10 @@ def test_config_parses_into_triton_model_config_and_matches_the_graph(exported, 
         check_tensor(entry, value)
     for entry, value in zip(config.output, proto.graph.output):
         check_tensor(entry, value)
-    assert config.HasField("dynamic_batching") and max(config.dynamic_batching.preferred_batch_size) <= config.max_batch_size
+    assert (
+        config.HasField("dynamic_batching")
+        and max(config.dynamic_batching.preferred_batch_size) <= config.max_batch_size
+    )
     assert [PB2.ModelInstanceGroup.Kind.Name(g.kind) for g in config.instance_group] == ["KIND_GPU"]
     (trt,) = config.optimization.execution_accelerators.gpu_execution_accelerator
     assert trt.name == "tensorrt" and trt.parameters["precision_mode"] == "FP16"

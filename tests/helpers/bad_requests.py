@@ -3,6 +3,7 @@ table repeats none.
 
 Each case: id, model, body, headers, the status it must get, and text its message must contain.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,14 @@ CASES = [  # id, model, body, headers, status, text the message must contain
     ("unknown-top-level-key", "wote", mp(extra=1), MSG, 400, "body.extra"),
     ("no-inputs", "wote", msgpack.packb({"parameters": {}}), MSG, 400, "inputs"),
     ("missing-input", "wote", mp(wire(ego=None)), MSG, 400, "inputs.ego"),
-    ("missing-semantic-for-rule", "wote", mp(wire(semantic=None), {"cost_source": "rule"}), MSG, 400,
-     "inputs.semantic"),
+    (
+        "missing-semantic-for-rule",
+        "wote",
+        mp(wire(semantic=None), {"cost_source": "rule"}),
+        MSG,
+        400,
+        "inputs.semantic",
+    ),
     ("no-style-no-history", "wote", mp(wire(style=None)), MSG, 400, "inputs.style"),
     ("unknown-input", "wote", mp(wire(foo=good("ego"))), MSG, 400, "inputs.foo"),
     ("wrong-dtype", "wote", mp(wire(ego=good("ego").astype(np.int64))), MSG, 422, "inputs.ego.dtype"),
@@ -43,18 +50,45 @@ CASES = [  # id, model, body, headers, status, text the message must contain
     ("data-length", "wote", mp(wire(ego=tensor("float32", [2, 3], b"\0" * 20))), MSG, 400, "inputs.ego.data"),
     ("tensor-map-incomplete", "wote", mp(wire(ego={"dtype": "float32", "shape": [2, 3]})), MSG, 400, "inputs.ego"),
     ("negative-dim", "wote", mp(wire(ego=tensor("float32", [2, -3], b""))), MSG, 400, "inputs.ego.shape"),
-    ("huge-declared-shape", "wote", mp(wire(bev=tensor("float32", [1 << 20, 1 << 20, 1 << 20, 8], b"\0"))), MSG, 413,
-     "inputs.bev.shape"),
+    (
+        "huge-declared-shape",
+        "wote",
+        mp(wire(bev=tensor("float32", [1 << 20, 1 << 20, 1 << 20, 8], b"\0"))),
+        MSG,
+        413,
+        "inputs.bev.shape",
+    ),
     ("nan", "wote", mp(wire(ego=nan_at("ego", np.nan))), MSG, 422, "inputs.ego"),
     ("inf", "wote", mp(wire(bev=nan_at("bev", np.inf))), MSG, 422, "inputs.bev"),
-    ("empty-batch", "wote",
-     mp({n: codec.encode_tensor(a[:0], codec.MSGPACK) for n, a in make_inputs(TINY["wote"]).items()}),
-     MSG, 422, "empty batch"),
-    ("batch-over-max", "wote",
-     mp({n: codec.encode_tensor(np.repeat(a[:1], 33, 0), codec.MSGPACK) for n, a in make_inputs(TINY["wote"]).items()}),
-     MSG, 422, "max_batch_size"),
-    ("history-too-short", "wote", mp(wire(style=None, history=np.zeros((2, 1, 5), np.float32))), MSG, 422,
-     "inputs.history"),
+    (
+        "empty-batch",
+        "wote",
+        mp({n: codec.encode_tensor(a[:0], codec.MSGPACK) for n, a in make_inputs(TINY["wote"]).items()}),
+        MSG,
+        422,
+        "empty batch",
+    ),
+    (
+        "batch-over-max",
+        "wote",
+        mp(
+            {
+                n: codec.encode_tensor(np.repeat(a[:1], 33, 0), codec.MSGPACK)
+                for n, a in make_inputs(TINY["wote"]).items()
+            }
+        ),
+        MSG,
+        422,
+        "max_batch_size",
+    ),
+    (
+        "history-too-short",
+        "wote",
+        mp(wire(style=None, history=np.zeros((2, 1, 5), np.float32))),
+        MSG,
+        422,
+        "inputs.history",
+    ),
     ("unknown-model", "nope", mp(), MSG, 404, "model"),
     ("unknown-cost-source", "wote", mp(parameters={"cost_source": "magic"}), MSG, 400, "parameters.cost_source"),
     ("resworld-rule", "resworld", mp(wire("resworld"), {"cost_source": "rule"}), MSG, 400, "parameters.cost_source"),
@@ -65,13 +99,30 @@ CASES = [  # id, model, body, headers, status, text the message must contain
     ("bad-output-dtype", "wote", mp(parameters={"output_dtype": "float64"}), MSG, 400, "parameters.output_dtype"),
     ("content-type", "wote", mp(), {"Content-Type": "text/plain"}, 415, "Content-Type"),
     ("no-content-type", "wote", mp(), {}, 415, "Content-Type"),
-    ("bad-base64", "wote",
-     json.dumps({"inputs": {"ego": {"dtype": "float32", "shape": [2, 3], "data": "@@@"}}}).encode(),
-     JSN, 400, "inputs.ego.data"),
+    (
+        "bad-base64",
+        "wote",
+        json.dumps({"inputs": {"ego": {"dtype": "float32", "shape": [2, 3], "data": "@@@"}}}).encode(),
+        JSN,
+        400,
+        "inputs.ego.data",
+    ),
     ("ragged-list", "wote", json.dumps({"inputs": {"ego": [[1, 2, 3], [1, 2]]}}).encode(), JSN, 422, "inputs.ego"),
     ("list-of-strings", "wote", json.dumps({"inputs": {"ego": [["a", "b", "c"]]}}).encode(), JSN, 422, "inputs.ego"),
-    ("semantic-list-out-of-range", "wote",
-     json.dumps({"inputs": {**{n: a.tolist() for n, a in make_inputs(TINY["wote"]).items()},
-                            "semantic": np.full((2, 24, 32), 300).tolist()},
-                 "parameters": {"cost_source": "rule"}}).encode(), JSN, 422, "inputs.semantic"),
+    (
+        "semantic-list-out-of-range",
+        "wote",
+        json.dumps(
+            {
+                "inputs": {
+                    **{n: a.tolist() for n, a in make_inputs(TINY["wote"]).items()},
+                    "semantic": np.full((2, 24, 32), 300).tolist(),
+                },
+                "parameters": {"cost_source": "rule"},
+            }
+        ).encode(),
+        JSN,
+        422,
+        "inputs.semantic",
+    ),
 ]

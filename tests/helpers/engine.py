@@ -1,9 +1,10 @@
 """Engine calls held on demand, so that a request stays in flight as long as a test likes."""
+
 from __future__ import annotations
 
 import threading
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import pytest
 

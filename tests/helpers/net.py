@@ -1,11 +1,12 @@
 """Loopback sockets, a real uvicorn server on one, and requests sent over a socket by hand."""
+
 from __future__ import annotations
 
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import uvicorn
 
@@ -55,14 +56,16 @@ class Upload:
 
     def __init__(self, port: int, body: bytes, path: str = "/v1/models/wote/predict") -> None:
         self.sock = socket.create_connection((HOST, port), timeout=30)
-        self.head = (f"POST {path} HTTP/1.1\r\nHost: test\r\nContent-Type: {codec.MSGPACK}\r\n"
-                     f"Content-Length: {len(body)}\r\n\r\n").encode()
+        self.head = (
+            f"POST {path} HTTP/1.1\r\nHost: test\r\nContent-Type: {codec.MSGPACK}\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n"
+        ).encode()
         self.data, self.sent = self.head + body, 0
 
     def send(self, upto: int | None = None) -> None:
         """Send the request up to byte `upto` (all of it by default)."""
         upto = len(self.data) if upto is None else upto
-        self.sock.sendall(self.data[self.sent:upto])
+        self.sock.sendall(self.data[self.sent : upto])
         self.sent = upto
 
     def response(self) -> tuple[int, dict[str, str], bytes]:

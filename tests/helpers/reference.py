@@ -1,4 +1,5 @@
 """Independent references for served answers: the torch graphs, and ONNX Runtime sessions of the test's own."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,7 +12,7 @@ from service.engine import Engine
 def torch_reference(model: PlanS, graph: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The torch graph's outputs on numpy feeds: the independent reference for the served answers."""
     module = model.graphs[graph]
-    names = getattr(module, "input_names")
+    names = module.input_names
     args = {n: torch.from_numpy(np.ascontiguousarray(feeds[n])) for n in names}
     with torch.no_grad():
         out = module(**args)

@@ -1,4 +1,5 @@
 """Shared memory in the tests: unique object names, arrays written into a segment, the V2 region route."""
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """The tiny presets every service-side test runs on: configs, the exports' handle, settings, inputs; the repo root."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,11 +13,30 @@ from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = {
-    "wote": WoteConfig(grid_h=16, grid_w=16, bev_channels=8, num_anchors=16, film_hidden=8, decoder_hidden=8,
-                       semantic_h=24, semantic_w=32),
-    "resworld": ResWorldConfig(grid_h=20, grid_w=20, bev_channels=8, style_dim=4, query_dim=16, prior_grid=10,
-                               film_hidden=8, decoder_hidden=8, ffn_hidden=16, prior_heads=2, deform_heads=4,
-                               refine_layers=1),
+    "wote": WoteConfig(
+        grid_h=16,
+        grid_w=16,
+        bev_channels=8,
+        num_anchors=16,
+        film_hidden=8,
+        decoder_hidden=8,
+        semantic_h=24,
+        semantic_w=32,
+    ),
+    "resworld": ResWorldConfig(
+        grid_h=20,
+        grid_w=20,
+        bev_channels=8,
+        style_dim=4,
+        query_dim=16,
+        prior_grid=10,
+        film_hidden=8,
+        decoder_hidden=8,
+        ffn_hidden=16,
+        prior_heads=2,
+        deform_heads=4,
+        refine_layers=1,
+    ),
 }
 
 
@@ -35,8 +55,9 @@ def make_settings(tiny: Tiny, **overrides: object) -> Settings:
     return Settings(**{**base, **overrides})
 
 
-def make_inputs(cfg: PlanSConfig, batch: int = 2, anchors: int | None = None, seed: int = 0,
-                history: bool = False) -> dict[str, np.ndarray]:
+def make_inputs(
+    cfg: PlanSConfig, batch: int = 2, anchors: int | None = None, seed: int = 0, history: bool = False
+) -> dict[str, np.ndarray]:
     """Random contract-shaped inputs for a tiny preset: style (or history), semantic and anchors for wote."""
     rng = np.random.default_rng(seed)
     f32 = np.float32

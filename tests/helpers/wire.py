@@ -1,4 +1,5 @@
 """Request bodies and headers on the wire: v1 msgpack/JSON, V2 (JSON header + binary tail), and the bearer token."""
+
 from __future__ import annotations
 
 import json
@@ -27,8 +28,13 @@ def msgpack_body(inputs: dict[str, np.ndarray], parameters: dict | None = None) 
     return msgpack.packb({"inputs": tensors, "parameters": parameters or {}}, use_bin_type=True)
 
 
-def post(client: TestClient, model: str, inputs: dict[str, np.ndarray], parameters: dict | None = None,
-         route: str = "predict"):
+def post(
+    client: TestClient,
+    model: str,
+    inputs: dict[str, np.ndarray],
+    parameters: dict | None = None,
+    route: str = "predict",
+):
     """POST a msgpack request with the TestClient."""
     return client.post(f"/v1/models/{model}/{route}", content=msgpack_body(inputs, parameters), headers=dict(MSG))
 
@@ -87,8 +93,10 @@ def v2(specs: list, tail: bytes = b"", header_length: int | str | None = "auto",
 def v2_good(model: str = "wote", **changes) -> list[dict]:
     """The V2 specs (JSON data) of a good batch-2 request, with `changes` (name -> spec dict, or None to drop)."""
     datatype = {"float32": "FP32", "uint8": "UINT8"}
-    specs = {n: {"name": n, "shape": list(a.shape), "datatype": datatype[a.dtype.name], "data": a.reshape(-1).tolist()}
-             for n, a in make_inputs(TINY[model], batch=2).items()}
+    specs = {
+        n: {"name": n, "shape": list(a.shape), "datatype": datatype[a.dtype.name], "data": a.reshape(-1).tolist()}
+        for n, a in make_inputs(TINY[model], batch=2).items()
+    }
     for name, spec in changes.items():
         if spec is None:
             specs.pop(name)

@@ -1,4 +1,5 @@
 """Float64 NumPy re-implementations written from the contract, independent of grid_sample."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """plans-analyze on hand-built NAVSIM CSVs; every expected number below is worked out by hand."""
+
 import json
 
 import pytest
@@ -16,7 +17,14 @@ BASE_ROWS = {
 }
 SCORES = {
     "wote": {"a": 0.95, "b": 0.85, "c": 0.0, "d": 0.0, "e": 0.7},
-    "rule": {"a": 0.90, "b": 0.85, "c": 0.5, "d": 0.2, "e": 0.8, "g": 1.0},  # g is not in the others: dropped by the join
+    "rule": {
+        "a": 0.90,
+        "b": 0.85,
+        "c": 0.5,
+        "d": 0.2,
+        "e": 0.8,
+        "g": 1.0,
+    },  # g is not in the others: dropped by the join
     "learned": {"a": 0.95, "b": 0.80, "c": 0.9, "d": 0.2, "e": 0.6},
 }
 
@@ -50,7 +58,11 @@ def test_bands_win_rates_and_oracle_match_the_hand_computation(csvs):
     hard, medium, easy = res["bands"]
     assert (hard["n"], medium["n"], easy["n"]) == (2, 2, 1)
     assert hard["rule"] == pytest.approx(0.35) and hard["learned"] == pytest.approx(0.55) and hard["wote"] == 0.0
-    assert medium["wote"] == pytest.approx(0.775) and medium["rule"] == pytest.approx(0.825) and medium["learned"] == pytest.approx(0.7)
+    assert (
+        medium["wote"] == pytest.approx(0.775)
+        and medium["rule"] == pytest.approx(0.825)
+        and medium["learned"] == pytest.approx(0.7)
+    )
     assert easy["learned"] == pytest.approx(0.95)
     chal = {r["n_chal"]: r for r in res["n_chal"]}
     assert [chal[k]["n"] for k in range(6)] == [2, 1, 1, 1, 0, 0]
@@ -66,7 +78,10 @@ def test_bands_win_rates_and_oracle_match_the_hand_computation(csvs):
 def test_v2_columns_are_accepted_and_history_comfort_counts_as_comfort(tmp_path):
     header = "token,valid,log_name,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,traffic_light_compliance,ego_progress,time_to_collision_within_bound,lane_keeping,history_comfort,extended_comfort,score\n"
     base = tmp_path / "base.csv"
-    base.write_text(header + "x,True,log1,1,1,1,1,1,1,1,0.5,1,0.9\ny,True,log1,1,1,1,1,1,1,1,1,1,1.0\naverage,True,,1,1,1,1,1,1,1,0.75,1,0.95\n")
+    base.write_text(
+        header
+        + "x,True,log1,1,1,1,1,1,1,1,0.5,1,0.9\ny,True,log1,1,1,1,1,1,1,1,1,1,1.0\naverage,True,,1,1,1,1,1,1,1,0.75,1,0.95\n"
+    )
     other = tmp_path / "other.csv"
     other.write_text(header + "x,True,log1,1,1,1,1,1,1,1,1,1,1.0\ny,True,log1,1,1,1,1,1,1,1,1,1,0.8\n")
     res = analyze({"base": read_scores(base), "other": read_scores(other)})

@@ -1,5 +1,6 @@
 """The cost calibration: the fit recovers known parameters, the scorer graphs apply it (in PyTorch and in the
 exported ONNX graph), checkpoints carry it (schema 1 still loads), and the service serves its default lambda."""
+
 import math
 
 import numpy as np
@@ -24,10 +25,14 @@ from model.presets import PlanS
 from service.model_api import ModelAPI
 from service.settings import Settings
 
-CFG = WoteConfig(grid_h=16, grid_w=16, bev_channels=8, num_anchors=12, film_hidden=8, decoder_hidden=8,
-                 semantic_h=24, semantic_w=32)
-FITTED = {"learned": SourceCalibration(1.5, -0.5, 2.0), "rule": SourceCalibration(0.25, 11.0, 4.0),
-          "residual": SourceCalibration(1.0, 0.5, 0.5)}
+CFG = WoteConfig(
+    grid_h=16, grid_w=16, bev_channels=8, num_anchors=12, film_hidden=8, decoder_hidden=8, semantic_h=24, semantic_w=32
+)
+FITTED = {
+    "learned": SourceCalibration(1.5, -0.5, 2.0),
+    "rule": SourceCalibration(0.25, 11.0, 4.0),
+    "residual": SourceCalibration(1.0, 0.5, 0.5),
+}
 
 
 def calibrated_model() -> PlanS:
@@ -58,7 +63,8 @@ def test_scorer_fuses_the_calibrated_cost_as_a_float64_reference_does():
             out, ref = model.graphs[source](**kw), raw.graphs[source](**kw)
         c = cal.scale * ref.anchor_cost.double() + cal.offset
         fused = kw["scores"].double() + kw["lam"].double()[:, None] * torch.clamp(
-            torch.log1p(-torch.sigmoid(c)), min=math.log(1e-6))
+            torch.log1p(-torch.sigmoid(c)), min=math.log(1e-6)
+        )
         torch.testing.assert_close(out.anchor_cost.double(), c, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(out.fused_scores.double(), fused, rtol=1e-4, atol=1e-4)
 
@@ -97,8 +103,17 @@ def test_exported_rule_graph_computes_with_the_calibration_and_records_its_lambd
 def test_service_serves_each_sources_calibrated_lambda_when_asked_and_the_contracts_otherwise(exported):
     _, out = exported
     for validated in (True, False):
-        api = ModelAPI("wote", Settings(model_dir=out, providers=["CPUExecutionProvider"], threads=1, grpc_port=0,
-                                        warmup=False, validated_lambda=validated))
+        api = ModelAPI(
+            "wote",
+            Settings(
+                model_dir=out,
+                providers=["CPUExecutionProvider"],
+                threads=1,
+                grpc_port=0,
+                warmup=False,
+                validated_lambda=validated,
+            ),
+        )
         api.setup()
         for source, cal in FITTED.items():
             want = cal.default_lambda if validated else 1.0

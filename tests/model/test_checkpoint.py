@@ -1,4 +1,5 @@
 """Checkpoints rebuild the model from their own config and refuse a foreign schema."""
+
 import json
 
 import pytest

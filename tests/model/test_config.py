@@ -1,4 +1,5 @@
 """Grid helpers against hand-computed cell centres and grid_sample conventions."""
+
 import pytest
 import torch
 

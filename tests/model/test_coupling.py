@@ -1,5 +1,6 @@
 """Attention-level coupling: the cost gate, the deformable attention and the cost prior
 against plain float64 loop re-implementations."""
+
 import numpy as np
 import torch
 
@@ -7,8 +8,18 @@ from model.config import ResWorldConfig
 from model.coupling import CostGate, CostGatedDeformableAttention, CostPrior, NoGate
 from tests.model.reference import bilinear_np
 
-CFG = ResWorldConfig(grid_h=20, grid_w=20, bev_channels=8, query_dim=16, prior_grid=5, prior_heads=2,
-                     deform_heads=8, deform_points=3, deform_offset_m=2.0, horizon=4)
+CFG = ResWorldConfig(
+    grid_h=20,
+    grid_w=20,
+    bev_channels=8,
+    query_dim=16,
+    prior_grid=5,
+    prior_heads=2,
+    deform_heads=8,
+    deform_points=3,
+    deform_offset_m=2.0,
+    horizon=4,
+)
 EXTENT = (CFG.x_min, CFG.x_max, CFG.y_min, CFG.y_max)
 
 
@@ -21,8 +32,13 @@ def _randomise(module: torch.nn.Module, seed: int = 0) -> None:
 def _inputs(b: int = 2, seed: int = 1):
     g = torch.Generator().manual_seed(seed)
     q = torch.randn(b, CFG.horizon, CFG.query_dim, generator=g)
-    ref = torch.stack([torch.empty(b, CFG.horizon).uniform_(-20, 20, generator=g),
-                       torch.empty(b, CFG.horizon).uniform_(-10, 10, generator=g)], -1)
+    ref = torch.stack(
+        [
+            torch.empty(b, CFG.horizon).uniform_(-20, 20, generator=g),
+            torch.empty(b, CFG.horizon).uniform_(-10, 10, generator=g),
+        ],
+        -1,
+    )
     bev = torch.randn(b, CFG.bev_channels, CFG.grid_h, CFG.grid_w, generator=g)
     logits = torch.randn(b, 4, CFG.grid_h, CFG.grid_w, generator=g) * 3
     return q, ref, bev, logits
@@ -59,14 +75,18 @@ def test_gated_deformable_attention_matches_loop_reference():
     m = CostGatedDeformableAttention(CFG, CostGate(CFG))
     _randomise(m)
     q, ref, bev, logits = _inputs()
-    np.testing.assert_allclose(m(q, ref, bev, logits).detach().numpy(), deform_attn_np(m, q, ref, bev, logits, True), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        m(q, ref, bev, logits).detach().numpy(), deform_attn_np(m, q, ref, bev, logits, True), rtol=1e-4, atol=1e-5
+    )
 
 
 def test_ungated_deformable_attention_matches_loop_reference():
     m = CostGatedDeformableAttention(CFG, NoGate())
     _randomise(m)
     q, ref, bev, logits = _inputs()
-    np.testing.assert_allclose(m(q, ref, bev, logits).detach().numpy(), deform_attn_np(m, q, ref, bev, logits, False), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        m(q, ref, bev, logits).detach().numpy(), deform_attn_np(m, q, ref, bev, logits, False), rtol=1e-4, atol=1e-5
+    )
 
 
 def test_closed_gate_head_contributes_nothing():
@@ -117,7 +137,9 @@ def test_cost_prior_matches_manual_attention():
     d, nh = CFG.query_dim, CFG.prior_heads
     wq, wk, wv = sd["attn.in_proj_weight"].split(d)
     bq, bk, bv = sd["attn.in_proj_bias"].split(d)
-    Q, K, V = (x.view(2, -1, nh, d // nh).transpose(1, 2) for x in (q.double() @ wq.T + bq, kv @ wk.T + bk, kv @ wv.T + bv))
+    Q, K, V = (
+        x.view(2, -1, nh, d // nh).transpose(1, 2) for x in (q.double() @ wq.T + bq, kv @ wk.T + bk, kv @ wv.T + bv)
+    )
     att = torch.softmax(Q @ K.transpose(-1, -2) / (d // nh) ** 0.5, dim=-1) @ V
     ref = q.double() + att.transpose(1, 2).reshape(2, -1, d) @ sd["attn.out_proj.weight"].T + sd["attn.out_proj.bias"]
     np.testing.assert_allclose(got.numpy(), ref.numpy(), rtol=1e-4, atol=1e-5)

@@ -1,4 +1,5 @@
 """Real-host shards: round trip, shape checks that name the array, and one training step on shards."""
+
 import json
 
 import numpy as np
@@ -7,8 +8,8 @@ import torch
 
 from model.checkpoint import load_checkpoint
 from model.data import iter_shards, shard_keys, write_shard
-from model.train import main as train_main
 from model.presets import preset_for
+from model.train import main as train_main
 from tests.model.world_fixtures import TINY_RESWORLD, TINY_WOTE, tiny_resworld, tiny_wote
 
 
@@ -43,7 +44,21 @@ def test_one_training_step_on_shards_through_the_cli(tmp_path, preset, tiny):
     cfg = (tiny_wote if preset == "wote" else tiny_resworld)()
     write_shard(tmp_path / "shards" / "000", preset_for(cfg).world().batch((0, 9, 0), 2)[0], cfg)
     sets = [a for k, v in tiny.items() for a in ("--set", f"{k}={v}")]
-    train_main(["--preset", preset, "--steps", "1", "--batch-size", "2", "--data", str(tmp_path / "shards"), "--out", str(tmp_path / "ckpt"), *sets])
+    train_main(
+        [
+            "--preset",
+            preset,
+            "--steps",
+            "1",
+            "--batch-size",
+            "2",
+            "--data",
+            str(tmp_path / "shards"),
+            "--out",
+            str(tmp_path / "ckpt"),
+            *sets,
+        ]
+    )
     model = load_checkpoint(tmp_path / "ckpt" / f"{preset}.safetensors")
     assert model.cfg == cfg
     log = [json.loads(line) for line in (tmp_path / "ckpt" / f"{preset}_train_log.jsonl").read_text().splitlines()]

@@ -1,4 +1,5 @@
 """The NAVSIM-like driving metrics (model.eval.driving) against hand-computed cases and a brute-force polygon test."""
+
 import numpy as np
 import pytest
 
@@ -142,9 +143,13 @@ def test_a_jerky_trajectory_fails_comfort():
 
 
 def test_pdm_score_is_navsims_product_and_weighted_average_by_hand():
-    table = {"no_at_fault_collisions": np.array([1.0, 0.5, 1.0]), "drivable_area_compliance": np.array([1.0, 1.0, 0.0]),
-             "progress_m": np.array([10.0, 20.0, 20.0]), "time_to_collision_within_bound": np.array([1.0, 0.0, 1.0]),
-             "comfort": np.array([0.0, 1.0, 1.0])}
+    table = {
+        "no_at_fault_collisions": np.array([1.0, 0.5, 1.0]),
+        "drivable_area_compliance": np.array([1.0, 1.0, 0.0]),
+        "progress_m": np.array([10.0, 20.0, 20.0]),
+        "time_to_collision_within_bound": np.array([1.0, 0.0, 1.0]),
+        "comfort": np.array([0.0, 1.0, 1.0]),
+    }
     out = pdm_scores(table, best=20.0)
     assert list(out)[: len(COLUMNS)] == list(COLUMNS)
     np.testing.assert_allclose(out["ego_progress"], [0.5, 1.0, 1.0])

@@ -1,4 +1,5 @@
 """plans-eval: the metrics against hand computations and brute force, and a tiny end-to-end report."""
+
 import json
 
 import numpy as np

@@ -1,5 +1,6 @@
 """plans-eval's per-scene CSVs in NAVSIM's format, read back by plans-analyze; the band-switch selector by hand;
 the bootstrap intervals against the normal approximation."""
+
 import csv
 import json
 
@@ -39,8 +40,9 @@ def test_every_source_gets_a_navsim_csv_whose_score_recomputes_from_its_columns(
         assert len(scenes) == 6 and len({r["token"] for r in scenes}) == 6
         v = {c: np.array([float(r[c]) for r in scenes]) for c in COLUMNS}
         weighted = (5 * v["ego_progress"] + 5 * v["time_to_collision_within_bound"] + 2 * v["comfort"]) / 12
-        np.testing.assert_allclose(v["score"], v["no_at_fault_collisions"] * v["drivable_area_compliance"] * weighted,
-                                   atol=1e-5)
+        np.testing.assert_allclose(
+            v["score"], v["no_at_fault_collisions"] * v["drivable_area_compliance"] * weighted, atol=1e-5
+        )
         assert v["score"].mean() == pytest.approx(report["planning"][name]["score"], abs=1e-5)
 
 
@@ -65,8 +67,11 @@ def test_goals_keep_every_source_and_intervals_hold_their_value(evaluated):
 
 
 def test_band_switch_picks_the_best_variant_per_baseline_band_by_hand():
-    scores = {"wote": [0.95, 0.85, 0.0, 0.0, 0.7], "rule": [0.9, 0.85, 0.5, 0.2, 0.8],
-              "learned": [0.95, 0.8, 0.9, 0.2, 0.6]}
+    scores = {
+        "wote": [0.95, 0.85, 0.0, 0.0, 0.7],
+        "rule": [0.9, 0.85, 0.5, 0.2, 0.8],
+        "learned": [0.95, 0.8, 0.9, 0.2, 0.6],
+    }
     sub = {c: 1.0 for c in COLUMNS[:-1]}
     tables = {n: {t: {**sub, "score": s} for t, s in zip("abcde", v)} for n, v in scores.items()}
     res = analyze(tables)["band_switch"]

@@ -1,4 +1,5 @@
 """`plans example`: a held-out scene's request in the v1 wire format, and the committed wote example's answer."""
+
 from __future__ import annotations
 
 import json
@@ -76,9 +77,11 @@ def test_committed_example_is_exactly_what_plans_example_writes(recorded):
 
 def test_committed_answer_is_the_shipped_checkpoints(recorded):
     req = recorded["request"]
-    regenerate = (f"{recorded['checkpoint']} answers otherwise now: regenerate the example with plans example wote "
-                  f"--scene {req['scene']} --bev-dtype {req['bev_dtype']} --out examples/wote.msgpack "
-                  f"--answer {recorded['checkpoint']}")
+    regenerate = (
+        f"{recorded['checkpoint']} answers otherwise now: regenerate the example with plans example wote "
+        f"--scene {req['scene']} --bev-dtype {req['bev_dtype']} --out examples/wote.msgpack "
+        f"--answer {recorded['checkpoint']}"
+    )
     arrays, parameters = load_request(EXAMPLE)
     got = answer(load_checkpoint(ROOT / recorded["checkpoint"]), arrays, parameters)
     assert got["best_anchor"] == recorded["outputs"]["best_anchor"], regenerate
@@ -92,8 +95,9 @@ def run_onnxruntime(tmp_path: Path, checkpoint: Path, arrays: dict[str, np.ndarr
     meta = preset_metadata(model, sha256_file(checkpoint))
     with quiet():
         paths = {g: export_graph(model, g, tmp_path / f"{g}.onnx", meta) for g in ("style", "learned")}
-    style_graph, scorer = (ort.InferenceSession(str(paths[g]), providers=["CPUExecutionProvider"])
-                           for g in ("style", "learned"))
+    style_graph, scorer = (
+        ort.InferenceSession(str(paths[g]), providers=["CPUExecutionProvider"]) for g in ("style", "learned")
+    )
     feeds = {n: arrays[n].astype(np.float32) for n in ("bev", "ego", "anchors", "scores")}
     feeds["style"] = style_graph.run(["style"], {"history": arrays["history"]})[0]
     feeds["lam"] = np.full(1, lam, np.float32)

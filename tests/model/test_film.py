@@ -1,4 +1,5 @@
 """Dual AdaFiLM: the fixed channel split and identity at initialisation."""
+
 import torch
 
 from model.film import DualAdaFiLM

@@ -1,4 +1,5 @@
 """anchor_cost and fuse_rewards against the float64 NumPy reference (its own bilinear interpolation)."""
+
 import numpy as np
 import torch
 
@@ -21,7 +22,9 @@ def test_anchor_cost_matches_float64_reference_inside_and_outside_the_grid():
     psi = torch.randn(2, 5, 6, generator=g)  # heading column: must be ignored
     anchors = torch.stack([x, y, psi], dim=-1)
     got = anchor_cost(logits, anchors, cfg)
-    ref = anchor_cost_np(logits.double().numpy(), anchors.double().numpy(), (cfg.x_min, cfg.x_max, cfg.y_min, cfg.y_max))
+    ref = anchor_cost_np(
+        logits.double().numpy(), anchors.double().numpy(), (cfg.x_min, cfg.x_max, cfg.y_min, cfg.y_max)
+    )
     np.testing.assert_allclose(got.numpy(), ref, rtol=1e-5, atol=1e-5)
     assert torch.equal(got, anchor_cost(logits, anchors[..., :2], cfg))
 
@@ -47,9 +50,13 @@ def test_fuse_rewards_matches_reference_with_per_sample_lambda():
     cost = torch.randn(3, 7, generator=g) * 8
     lam = torch.tensor([0.0, 1.0, 2.5])
     got = fuse_rewards(scores, cost, lam)
-    np.testing.assert_allclose(got.numpy(), fuse_np(scores.double().numpy(), cost.double().numpy(), lam.numpy()), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        got.numpy(), fuse_np(scores.double().numpy(), cost.double().numpy(), lam.numpy()), rtol=1e-6, atol=1e-6
+    )
     assert torch.equal(got[0], scores[0])  # lambda 0 leaves the native score untouched
-    np.testing.assert_allclose(fuse_rewards(scores, cost, 2.5).numpy(), fuse_np(scores.numpy(), cost.numpy(), [2.5]), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        fuse_rewards(scores, cost, 2.5).numpy(), fuse_np(scores.numpy(), cost.numpy(), [2.5]), rtol=1e-6, atol=1e-6
+    )
 
 
 def test_fuse_rewards_clamps_at_log_eps_for_large_cost():

@@ -1,4 +1,5 @@
 """Every graph at batch 1 and 3: the contract's shapes and dtypes and inputs; gradients reach every parameter."""
+
 import dataclasses
 import inspect
 
@@ -12,8 +13,18 @@ from model.graphs import build_scorer
 from model.presets import PlanS
 
 WOTE = WoteConfig(grid_h=16, grid_w=16, bev_channels=8, num_anchors=12, semantic_h=32, semantic_w=16)
-RESWORLD = ResWorldConfig(grid_h=20, grid_w=20, bev_channels=8, query_dim=16, prior_grid=10, prior_heads=2,
-                          deform_heads=4, deform_points=2, refine_layers=2, ffn_hidden=32)
+RESWORLD = ResWorldConfig(
+    grid_h=20,
+    grid_w=20,
+    bev_channels=8,
+    query_dim=16,
+    prior_grid=10,
+    prior_heads=2,
+    deform_heads=4,
+    deform_points=2,
+    refine_layers=2,
+    ffn_hidden=32,
+)
 
 
 @pytest.mark.parametrize("batch", [1, 3])
@@ -83,12 +94,22 @@ def test_ablation_switches_remove_the_interfaces():
     assert any(".prior." in n for n in full) and any("gate_logit" in n for n in full)
 
 
-@pytest.mark.parametrize("cfg, graphs", [
-    (WOTE, {"style": ("history",), "learned": ("bev", "ego", "style", "anchors", "scores", "lam"),
-            "rule": ("semantic", "anchors", "scores", "lam"),
-            "residual": ("bev", "ego", "style", "semantic", "anchors", "scores", "lam")}),
-    (RESWORLD, {"style": ("history",), "coupler": ("bev", "ego", "style", "queries")}),
-], ids=["wote", "resworld"])
+@pytest.mark.parametrize(
+    "cfg, graphs",
+    [
+        (
+            WOTE,
+            {
+                "style": ("history",),
+                "learned": ("bev", "ego", "style", "anchors", "scores", "lam"),
+                "rule": ("semantic", "anchors", "scores", "lam"),
+                "residual": ("bev", "ego", "style", "semantic", "anchors", "scores", "lam"),
+            },
+        ),
+        (RESWORLD, {"style": ("history",), "coupler": ("bev", "ego", "style", "queries")}),
+    ],
+    ids=["wote", "resworld"],
+)
 def test_each_forward_takes_exactly_the_onnx_inputs_the_service_feeds(cfg, graphs):
     """The reference: the input names and order of the graphs exported before the per-preset split."""
     model = PlanS(cfg)

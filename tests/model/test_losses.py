@@ -1,4 +1,5 @@
 """Losses against hand-written float64 formulas."""
+
 import numpy as np
 import torch
 
@@ -16,7 +17,9 @@ def test_cost_loss_is_sum_over_channels_of_mean_bce():
 
 
 def test_nearest_anchor_and_anchor_ce():
-    anchors = torch.tensor([[[[0.0, 0.0], [1.0, 0.0]], [[0.0, 1.0], [1.0, 1.0]], [[0.0, 3.0], [0.0, 3.0]]]])  # (1, 3, 2, 2)
+    anchors = torch.tensor(
+        [[[[0.0, 0.0], [1.0, 0.0]], [[0.0, 1.0], [1.0, 1.0]], [[0.0, 3.0], [0.0, 3.0]]]]
+    )  # (1, 3, 2, 2)
     expert = torch.tensor([[[0.1, 0.9], [1.0, 1.2]]])
     assert nearest_anchor(anchors, expert).tolist() == [1]
     scores = torch.tensor([[0.0, 2.0, -1.0]])

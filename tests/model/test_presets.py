@@ -1,4 +1,5 @@
 """The preset classes: which one a config gets, the graphs and shard arrays each declares, the anchor builder."""
+
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -25,10 +26,14 @@ def test_each_config_gets_its_preset_and_an_unknown_one_is_named():
         PlanS(OtherConfig())
 
 
-@pytest.mark.parametrize("make_cfg, graphs, plan_keys", [
-    (tiny_wote, ("style", "learned", "rule", "residual"), ("anchors", "scores")),
-    (tiny_resworld, ("style", "coupler"), ("queries",)),
-], ids=["wote", "resworld"])
+@pytest.mark.parametrize(
+    "make_cfg, graphs, plan_keys",
+    [
+        (tiny_wote, ("style", "learned", "rule", "residual"), ("anchors", "scores")),
+        (tiny_resworld, ("style", "coupler"), ("queries",)),
+    ],
+    ids=["wote", "resworld"],
+)
 def test_graphs_and_shard_arrays_match_the_contract(make_cfg, graphs, plan_keys):
     """Reference: the contract's graph names per preset and docs/world.md's shard table."""
     cfg = make_cfg()

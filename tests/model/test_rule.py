@@ -1,4 +1,5 @@
 """Rule cost on a hand-drawn semantic raster."""
+
 import numpy as np
 import torch
 

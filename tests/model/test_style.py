@@ -1,4 +1,5 @@
 """Kinematic style score by hand, the GRU encoder's shape, style dropout's frequency."""
+
 import math
 
 import pytest

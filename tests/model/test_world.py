@@ -1,12 +1,13 @@
 """The synthetic world: determinism, geometry against brute force, style in the history and the margins."""
+
 import numpy as np
 import pytest
 import torch
 
-from model.config import WoteConfig
-from model.style import kinematic_style_score
 from model.anchors import kmeans
+from model.config import WoteConfig
 from model.presets import preset_for
+from model.style import kinematic_style_score
 from model.world import sample_world
 from model.world.expert import STOP_GAP, ego_history, expert_trajectory
 from model.world.host import HostEncoder, load_anchors
@@ -17,7 +18,15 @@ from tests.model.world_fixtures import tiny_resworld, tiny_wote
 
 def straight_scene(boxes: list[list[float]], speed: float = 8.0, style=(0.5, 0.5)) -> Scene:
     """Two straight lanes (ego on the right one), 3.5 m wide, 2 m walkways."""
-    return Scene(0.0, 3.5, np.array([0.0, 3.5]), 2.0, np.asarray(boxes, dtype=np.float64).reshape(-1, 7), speed, np.asarray(style, dtype=np.float64))
+    return Scene(
+        0.0,
+        3.5,
+        np.array([0.0, 3.5]),
+        2.0,
+        np.asarray(boxes, dtype=np.float64).reshape(-1, 7),
+        speed,
+        np.asarray(style, dtype=np.float64),
+    )
 
 
 @pytest.mark.parametrize("make_cfg", [tiny_wote, tiny_resworld])

@@ -4,6 +4,7 @@ Property: every body either decodes to a job that the engine then runs, or is re
 whose status is a 4xx; nothing else is ever raised, and a declared size never allocates before it is
 checked. Fast runs go in `make test`; `pytest -m slow tests/reliability` runs the full counts.
 """
+
 from __future__ import annotations
 
 import base64
@@ -30,8 +31,13 @@ SIZES = [pytest.param(FAST, id="fast"), pytest.param(FULL, id="full", marks=pyte
 
 
 def fuzz(n: int) -> settings:
-    return settings(max_examples=n, deadline=None, database=None, derandomize=n == FAST,  # `make test`: the same cases every run
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    return settings(
+        max_examples=n,
+        deadline=None,
+        database=None,
+        derandomize=n == FAST,  # `make test`: the same cases every run
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,11 +80,20 @@ def run_v2(api: ModelAPI, body: bytes, header_length: str | None) -> None:
 def values(ints: st.SearchStrategy[int]) -> st.SearchStrategy:
     """Any msgpack/JSON value, small."""
     leaf = st.none() | st.booleans() | ints | st.floats() | st.text(max_size=8)
-    return st.recursive(leaf, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3), max_leaves=8)
+    return st.recursive(
+        leaf, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3), max_leaves=8
+    )
 
 
 def dims(ints: st.SearchStrategy[int]) -> st.SearchStrategy:
-    return st.integers(-3, 40) | st.sampled_from([0, 1, 2**31, 2**32 + 1, 2**62]) | ints | st.booleans() | st.floats() | st.text(max_size=2)
+    return (
+        st.integers(-3, 40)
+        | st.sampled_from([0, 1, 2**31, 2**32 + 1, 2**62])
+        | ints
+        | st.booleans()
+        | st.floats()
+        | st.text(max_size=2)
+    )
 
 
 def tensors(ints: st.SearchStrategy[int], binary: bool) -> st.SearchStrategy:
@@ -87,8 +102,12 @@ def tensors(ints: st.SearchStrategy[int], binary: bool) -> st.SearchStrategy:
     shape = st.lists(dims(ints), max_size=10) | values(ints)
     raw = st.binary(max_size=4096)
     data = (raw if binary else raw.map(lambda b: base64.b64encode(b).decode())) | st.text(max_size=16) | values(ints)
-    typed = st.fixed_dictionaries({"dtype": dtype, "shape": shape, "data": data}) | st.dictionaries(st.sampled_from(["dtype", "shape", "data", "x"]), values(ints), max_size=4)
-    nested = st.recursive(st.floats(width=32) | st.integers(-300, 300), lambda c: st.lists(c, max_size=4), max_leaves=40)
+    typed = st.fixed_dictionaries({"dtype": dtype, "shape": shape, "data": data}) | st.dictionaries(
+        st.sampled_from(["dtype", "shape", "data", "x"]), values(ints), max_size=4
+    )
+    nested = st.recursive(
+        st.floats(width=32) | st.integers(-300, 300), lambda c: st.lists(c, max_size=4), max_leaves=40
+    )
     return typed | nested | values(ints)
 
 
@@ -108,9 +127,13 @@ def mutated_v1(model: str, fmt: str) -> st.SearchStrategy[bytes]:
             inputs[name] = draw(tensors(ints, fmt == codec.MSGPACK))
         obj: object = {"inputs": inputs}
         if draw(st.booleans()):
-            obj["parameters"] = draw(st.dictionaries(st.sampled_from([*PARAMETERS, "x"]), values(ints), max_size=3) | values(ints))
+            obj["parameters"] = draw(
+                st.dictionaries(st.sampled_from([*PARAMETERS, "x"]), values(ints), max_size=3) | values(ints)
+            )
         if draw(st.integers(0, 9)) == 0:
-            obj = draw(st.dictionaries(st.text(max_size=8), values(ints), max_size=3)) | draw(st.sampled_from([{}, obj]))
+            obj = draw(st.dictionaries(st.text(max_size=8), values(ints), max_size=3)) | draw(
+                st.sampled_from([{}, obj])
+            )
         if draw(st.integers(0, 19)) == 0:
             obj = draw(values(ints))  # not a map at all
         raw = msgpack.packb(obj, use_bin_type=True) if fmt == codec.MSGPACK else json.dumps(obj).encode()
@@ -131,22 +154,52 @@ def v2_bodies(draw, model: str) -> tuple[bytes, str | None]:
         spec = {"name": name, "shape": list(arr.shape), "datatype": kserve.NUMPY_TO_V2[arr.dtype.name]}
         if draw(st.booleans()):
             data = arr.tobytes()
-            spec["parameters"] = {"binary_data_size": len(data) + (0 if clean else draw(st.sampled_from([0, 0, 0, -4, 4, 1])))}
+            spec["parameters"] = {
+                "binary_data_size": len(data) + (0 if clean else draw(st.sampled_from([0, 0, 0, -4, 4, 1])))
+            }
             tails.append(data)
         else:
             spec["data"] = arr.reshape(-1).tolist()
         specs.append(spec)
     for _ in range(0 if clean else draw(st.integers(0, 2))):
-        specs.insert(draw(st.integers(0, len(specs))), draw(st.dictionaries(st.sampled_from(["name", "shape", "datatype", "data", "parameters"]), values(st.integers()), max_size=5)
-                                                           | st.fixed_dictionaries({"name": st.sampled_from(["ego", "bev", "x"]), "shape": st.lists(dims(st.integers()), max_size=5),
-                                                                                    "datatype": st.sampled_from([*kserve.V2_TO_NUMPY, "BYTES", "FP64"]) | values(st.integers()),
-                                                                                    "parameters": st.fixed_dictionaries({"binary_data_size": dims(st.integers())}) | values(st.integers())})))
+        specs.insert(
+            draw(st.integers(0, len(specs))),
+            draw(
+                st.dictionaries(
+                    st.sampled_from(["name", "shape", "datatype", "data", "parameters"]),
+                    values(st.integers()),
+                    max_size=5,
+                )
+                | st.fixed_dictionaries(
+                    {
+                        "name": st.sampled_from(["ego", "bev", "x"]),
+                        "shape": st.lists(dims(st.integers()), max_size=5),
+                        "datatype": st.sampled_from([*kserve.V2_TO_NUMPY, "BYTES", "FP64"]) | values(st.integers()),
+                        "parameters": st.fixed_dictionaries({"binary_data_size": dims(st.integers())})
+                        | values(st.integers()),
+                    }
+                )
+            ),
+        )
     header: dict = {"inputs": specs}
-    for key in [] if clean else draw(st.lists(st.sampled_from(["parameters", "outputs", "id"]), max_size=3, unique=True)):
-        header[key] = draw(values(st.integers()) | st.dictionaries(st.sampled_from(["lambda", "cost_source", "output_dtype", "binary_data_output", "x"]), values(st.integers()), max_size=3))
+    for key in (
+        [] if clean else draw(st.lists(st.sampled_from(["parameters", "outputs", "id"]), max_size=3, unique=True))
+    ):
+        header[key] = draw(
+            values(st.integers())
+            | st.dictionaries(
+                st.sampled_from(["lambda", "cost_source", "output_dtype", "binary_data_output", "x"]),
+                values(st.integers()),
+                max_size=3,
+            )
+        )
     head = json.dumps(header).encode()
     tail = b"".join(tails) + (b"" if clean else draw(st.sampled_from([b"", b"", b"\0" * 3])))
-    length = str(len(head)) if clean else draw(st.sampled_from([str(len(head))] * 4 + [None, "", "-1", "abc", str(len(head) + len(tail) + 1), "0"]))
+    length = (
+        str(len(head))
+        if clean
+        else draw(st.sampled_from([str(len(head))] * 4 + [None, "", "-1", "abc", str(len(head) + len(tail) + 1), "0"]))
+    )
     return (head + tail if length != "0" else head), length
 
 
@@ -195,11 +248,22 @@ def test_mutated_v2_requests_run_or_get_a_4xx(apis, model, n):
 @pytest.mark.parametrize("n", SIZES)
 def test_huge_declared_shapes_are_refused_before_any_allocation(apis, n):
     @fuzz(n)
-    @given(st.lists(st.integers(1, 2**40), min_size=1, max_size=6).filter(lambda s: int(np.prod(s, dtype=object)) * 4 > LIMIT),
-           st.sampled_from([codec.MSGPACK, codec.JSON]), st.booleans())
+    @given(
+        st.lists(st.integers(1, 2**40), min_size=1, max_size=6).filter(
+            lambda s: int(np.prod(s, dtype=object)) * 4 > LIMIT
+        ),
+        st.sampled_from([codec.MSGPACK, codec.JSON]),
+        st.booleans(),
+    )
     def check(shape, fmt, v2):
         if v2:
-            head = json.dumps({"inputs": [{"name": "bev", "shape": shape, "datatype": "FP32", "parameters": {"binary_data_size": 16}}]}).encode()
+            head = json.dumps(
+                {
+                    "inputs": [
+                        {"name": "bev", "shape": shape, "datatype": "FP32", "parameters": {"binary_data_size": 16}}
+                    ]
+                }
+            ).encode()
             call = lambda: run_v2(apis["wote"], head + b"\0" * 16, str(len(head)))  # noqa: E731
         else:
             data = b"\0" * 16 if fmt == codec.MSGPACK else base64.b64encode(b"\0" * 16).decode()

@@ -1,6 +1,7 @@
 """SIGTERM against a real `plans-serve`: every request begun (from its first byte) is answered, new connections
 are refused, and the process exits 0 in time. Requests go over hand-made sockets so that a test can stop an
 upload anywhere; answers are checked against the torch model."""
+
 from __future__ import annotations
 
 import os

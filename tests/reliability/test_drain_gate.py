@@ -1,4 +1,5 @@
 """The drain's pieces on their own: DrainGate (plain ASGI) and the connection that counts from the first byte."""
+
 from __future__ import annotations
 
 import asyncio

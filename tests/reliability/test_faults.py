@@ -5,6 +5,7 @@ An engine failing one batch is in tests/reliability/test_failures.py (over HTTP:
 500) and tests/service/test_batching.py::test_failing_batch_fails_only_its_requests; startup through the app (not
 the CLI) is in tests/service/test_settings_render.py.
 """
+
 from __future__ import annotations
 
 import os
@@ -59,8 +60,23 @@ EXPECTED = {  # kind -> what the one "startup refused:" line says
 def test_plans_serve_refuses_to_start_on_a_missing_truncated_or_altered_graph(tiny, tmp_path):
     procs = {}
     for kind in EXPECTED:
-        cmd = [sys.executable, "-m", "service.cli", "--port", str(free_port()), "--models", "wote", "--model-dir", str(broken_dir(tiny, tmp_path, kind))]
-        procs[kind] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PLANS_PROVIDERS": "CPUExecutionProvider"})
+        cmd = [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "--port",
+            str(free_port()),
+            "--models",
+            "wote",
+            "--model-dir",
+            str(broken_dir(tiny, tmp_path, kind)),
+        ]
+        procs[kind] = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PLANS_PROVIDERS": "CPUExecutionProvider"},
+        )
     for kind, proc in procs.items():
         try:
             out, _ = proc.communicate(timeout=90)
@@ -77,7 +93,9 @@ def test_ready_only_once_every_graph_is_loaded_and_warm(tiny, monkeypatch):
     setup = runtime_module.ModelAPI.setup
     monkeypatch.setattr(runtime_module.ModelAPI, "setup", lambda api: (release.wait(30), setup(api)))
     run = Engine.run
-    monkeypatch.setattr(Engine, "run", lambda self, feeds, outputs=None: (warmed.append(self.path.stem), run(self, feeds, outputs))[1])
+    monkeypatch.setattr(
+        Engine, "run", lambda self, feeds, outputs=None: (warmed.append(self.path.stem), run(self, feeds, outputs))[1]
+    )
     app = create_app(make_settings(tiny, models=["wote"]))
     sock = free_socket()
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))

@@ -3,6 +3,7 @@
 References: protobuf's own parser (tritonclient's copy of Triton's proto) for what a message holds, and the
 same ok-or-4xx property as the HTTP decoders. Fast runs go in `make test`; `pytest -m slow` runs the full counts.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -21,7 +22,9 @@ from tests.helpers.tiny import TINY, make_inputs, make_settings
 LIMIT = 1 << 20
 FAST, FULL = 60, 500
 PARAMETER_VALUES = {  # InferParameter's choices and what each may hold
-    "double_param": st.floats(), "int64_param": st.integers(-2**63, 2**63 - 1), "bool_param": st.booleans(),
+    "double_param": st.floats(),
+    "int64_param": st.integers(-(2**63), 2**63 - 1),
+    "bool_param": st.booleans(),
     "string_param": st.sampled_from(["learned", "rule", "float16", "cost_map,fused_scores", "", "x"]),
 }
 OTHER_TYPES = st.sampled_from(["FP16", "INT64", "FP64", "BYTES", ""])
@@ -31,8 +34,13 @@ SIZES = [pytest.param(FAST, id="fast"), pytest.param(FULL, id="full", marks=pyte
 
 
 def fuzz(n: int) -> settings:
-    return settings(max_examples=n, deadline=None, database=None, derandomize=n == FAST,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    return settings(
+        max_examples=n,
+        deadline=None,
+        database=None,
+        derandomize=n == FAST,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +102,7 @@ def requests(draw, model: str) -> bytes:
             contents.extend(arr.reshape(-1).tolist())
         else:
             data = arr.tobytes()
-            message.raw_input_contents.append(data[:draw(st.integers(0, len(data)))] if fault(10) else data)
+            message.raw_input_contents.append(data[: draw(st.integers(0, len(data)))] if fault(10) else data)
     if fault(2):
         message.raw_input_contents.append(draw(st.binary(max_size=64)))
     for key in [] if clean else draw(st.lists(PARAMETER_NAMES, max_size=3)):
@@ -137,7 +145,7 @@ def test_mutated_requests_split_without_copies_and_run_or_get_a_4xx(apis, model,
     @given(requests(model), st.integers(0, 9))
     def check(message, cut):
         if cut == 0:
-            message = message[:len(message) // 2]  # truncated mid-field
+            message = message[: len(message) // 2]  # truncated mid-field
         assert same_as_protobuf(message)
         split = split_or_none(message)
         if split is not None:
@@ -169,8 +177,9 @@ def test_accepted_raw_inputs_are_the_bytes_sent(apis, n):
 @pytest.mark.parametrize("n", SIZES)
 def test_the_framed_reply_is_what_protobuf_would_serialize(n):
     @fuzz(n)
-    @given(st.lists(st.binary(max_size=300), max_size=4), st.text(max_size=8),
-           st.lists(st.text(max_size=4), max_size=3))
+    @given(
+        st.lists(st.binary(max_size=300), max_size=4), st.text(max_size=8), st.lists(st.text(max_size=4), max_size=3)
+    )
     def check(raws, model, names):
         head = triton_pb2.ModelInferResponse(model_name=model, outputs=[{"name": n} for n in names])
         framed = wire.join_response(head.SerializeToString(), [memoryview(r) for r in raws])

@@ -5,6 +5,7 @@ real `plans-serve` on 127.0.0.1; the server's peak RSS comes from the kernel (`V
 through `/proc/PID/clear_refs`), not from sampling. The admission middleware is also driven directly over
 ASGI, where "nothing was read" can be checked exactly.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -35,8 +36,14 @@ BODY_TIMEOUT_S = 2.0
 MAX_BODY = 64 * MIB
 BUDGET = 256 * MIB
 PROBE_LIMIT_S = 0.1  # no health probe waits longer than this while a hostile request is handled
-ENV = {"PLANS_BODY_TIMEOUT_S": str(BODY_TIMEOUT_S), "PLANS_MAX_BODY_BYTES": str(MAX_BODY), "PLANS_THREADS": "1",
-       "PLANS_MAX_INFLIGHT_BYTES": str(BUDGET), "PLANS_MAX_CONNECTIONS": "512", "PLANS_GRPC_PORT": "0"}
+ENV = {
+    "PLANS_BODY_TIMEOUT_S": str(BODY_TIMEOUT_S),
+    "PLANS_MAX_BODY_BYTES": str(MAX_BODY),
+    "PLANS_THREADS": "1",
+    "PLANS_MAX_INFLIGHT_BYTES": str(BUDGET),
+    "PLANS_MAX_CONNECTIONS": "512",
+    "PLANS_GRPC_PORT": "0",
+}
 PREDICT = "/v1/models/wote/predict"
 MSGPACK_TYPE = {"Content-Type": codec.MSGPACK}
 
@@ -46,8 +53,19 @@ def srv(tiny, tmp_path_factory):
     """One `plans-serve` process (`--workers 1`: the budgets are per process, and its RSS is the one measured)."""
     log = Path(tmp_path_factory.mktemp("hostile")) / "serve.log"
     port = bench_server.free_port()
-    cmd = [sys.executable, "-m", "service.cli", "--host", bench_server.HOST, "--port", str(port), "--workers", "1",
-           "--log-level", "warning"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "--host",
+        bench_server.HOST,
+        "--port",
+        str(port),
+        "--workers",
+        "1",
+        "--log-level",
+        "warning",
+    ]
     env = {**bench_server.SERVICE_DEFAULTS, "PLANS_MODEL_DIR": str(tiny.model_dir), "PLANS_MODELS": "wote", **ENV}
     with bench_server.Server(cmd, port, "/v2/health/ready", log, env) as server:
         yield server
@@ -147,8 +165,12 @@ def post_hostile(srv, body: bytes, content_type: str, tmp_path: Path) -> tuple[i
     host, port = srv.url.removeprefix("http://").split(":")
     before = reset_peak_rss(srv.proc.pid)
     with Probe(srv.url) as probe:
-        out = subprocess.run([sys.executable, "-c", UPLOADER, host, port, PREDICT, content_type, str(file)],
-                             capture_output=True, timeout=60, check=True).stdout
+        out = subprocess.run(
+            [sys.executable, "-c", UPLOADER, host, port, PREDICT, content_type, str(file)],
+            capture_output=True,
+            timeout=60,
+            check=True,
+        ).stdout
     probe.check()
     head, _, answer = out.partition(b"\r\n\r\n")
     return int(head.split(b" ", 2)[1]), json.loads(answer), peak_rss(srv.proc.pid) - before, len(body)
@@ -162,8 +184,16 @@ def test_msgpack_bomb_is_a_4xx_without_stalling_probes_or_ballooning(srv, size, 
     assert growth <= 2 * n, f"peak RSS grew {growth / MIB:.0f} MiB for a {n / MIB:.0f} MiB body"
 
 
-@pytest.mark.parametrize("kind,size", [("zeros-as-bev", 8 * MIB), ("zeros-as-bev", MAX_BODY), ("empty-lists", MAX_BODY),
-                                       ("empty-maps", 8 * MIB), ("one-item-lists", MAX_BODY)])
+@pytest.mark.parametrize(
+    "kind,size",
+    [
+        ("zeros-as-bev", 8 * MIB),
+        ("zeros-as-bev", MAX_BODY),
+        ("empty-lists", MAX_BODY),
+        ("empty-maps", 8 * MIB),
+        ("one-item-lists", MAX_BODY),
+    ],
+)
 def test_json_bomb_is_a_4xx_without_stalling_probes_or_ballooning(srv, kind, size, tmp_path):
     status, answer, growth, n = post_hostile(srv, json_bomb(kind, size - 64), codec.JSON, tmp_path)
     assert status in (400, 413) and answer["error"].startswith("body:"), answer
@@ -191,8 +221,9 @@ def stalled_upload(url: str, length: int, sent: bytes = b"\x82") -> socket.socke
     """A connection that sends its headers declaring `length` body bytes, then `sent`, then nothing."""
     host, port = url.removeprefix("http://").split(":")
     sock = socket.create_connection((host, int(port)), timeout=30)
-    head = (f"POST {PREDICT} HTTP/1.1\r\nHost: {host}\r\nContent-Type: {codec.MSGPACK}\r\n"
-            f"Content-Length: {length}\r\n\r\n")
+    head = (
+        f"POST {PREDICT} HTTP/1.1\r\nHost: {host}\r\nContent-Type: {codec.MSGPACK}\r\nContent-Length: {length}\r\n\r\n"
+    )
     sock.sendall(head.encode() + sent)
     return sock
 
@@ -204,7 +235,7 @@ def read_until_closed(sock: socket.socket, deadline: float) -> bytes:
         sock.settimeout(max(deadline - time.monotonic(), 0.01))
         try:
             chunk = sock.recv(65536)
-        except (TimeoutError, socket.timeout):
+        except TimeoutError:
             break
         except ConnectionResetError:
             chunk = b""
@@ -327,8 +358,13 @@ class Client:
 
 
 def admission(app, max_requests: int = 4, max_bytes: int = 1000, timeout_s: float = 5.0, full: tuple = ()) -> Admission:
-    return Admission(app, budget=Budget(max_requests, max_bytes), body_timeout_s=timeout_s, max_body_bytes=800,
-                     queue_full=lambda model: model in full)
+    return Admission(
+        app,
+        budget=Budget(max_requests, max_bytes),
+        body_timeout_s=timeout_s,
+        max_body_bytes=800,
+        queue_full=lambda model: model in full,
+    )
 
 
 def test_asgi_over_the_byte_budget_is_503_with_nothing_read():

@@ -2,6 +2,7 @@
 fit the schema and inputs that do not. Zero 5xx; every refusal is JSON naming what was wrong; the server
 then still answers a good request exactly. `make test` runs a few cases per route, `make fuzz` >= 500.
 """
+
 from __future__ import annotations
 
 import collections
@@ -46,7 +47,9 @@ def fits_msgpack(value: object) -> object:
 def strategies(schema, operation) -> st.SearchStrategy:
     """Positive and negative cases of one operation, with {model} free or fixed to a served preset."""
     fixed = [None] if "{model}" not in operation.path else MODELS
-    return st.one_of([operation.as_strategy(mode, path_parameters={"model": m} if m else None) for mode in MODES for m in fixed])
+    return st.one_of(
+        [operation.as_strategy(mode, path_parameters={"model": m} if m else None) for mode in MODES for m in fixed]
+    )
 
 
 def fuzz_routes(url: str, schema, examples: int) -> collections.Counter:
@@ -74,18 +77,28 @@ def fuzz_routes(url: str, schema, examples: int) -> collections.Counter:
 def still_exact(url: str, tiny) -> None:
     """A good request after the fuzzing: the same answer as ONNX Runtime on its own."""
     inputs = make_inputs(tiny.configs["wote"], batch=2, seed=77)
-    r = httpx.post(f"{url}/v1/models/wote/predict", content=msgpack_body(inputs), headers={"Content-Type": codec.MSGPACK}, timeout=30)
+    r = httpx.post(
+        f"{url}/v1/models/wote/predict",
+        content=msgpack_body(inputs),
+        headers={"Content-Type": codec.MSGPACK},
+        timeout=30,
+    )
     assert r.status_code == 200, r.text
     got = codec.decode_outputs(msgpack.unpackb(r.content)["outputs"])
     engines = {g: Engine(tiny.model_dir / "wote" / f"{g}.onnx", warmup=False) for g in ("style", "learned")}
     np.testing.assert_allclose(got["fused_scores"], direct(engines, inputs, "learned", 1.0)["fused_scores"], atol=1e-5)
 
 
-@pytest.mark.parametrize("examples,least", [pytest.param(FAST, 50, id="fast"), pytest.param(FULL, 500, id="full", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "examples,least", [pytest.param(FAST, 50, id="fast"), pytest.param(FULL, 500, id="full", marks=pytest.mark.slow)]
+)
 def test_every_route_answers_generated_requests_without_a_5xx(server, tiny, examples, least):
     schema = schemathesis.openapi.from_dict(create_app(make_settings(tiny)).openapi())
     sent = fuzz_routes(server, schema, examples)
     routes = {r.ok().label for r in schema.get_all_operations()}
-    print(f"\nschemathesis: {sum(sent.values())} cases over {len(sent)} routes: " + ", ".join(f"{k} {v}" for k, v in sorted(sent.items())))
+    print(
+        f"\nschemathesis: {sum(sent.values())} cases over {len(sent)} routes: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(sent.items()))
+    )
     assert set(sent) == routes and sum(sent.values()) >= least
     still_exact(server, tiny)

@@ -4,12 +4,12 @@ Covered elsewhere and not repeated: 401 for a missing, wrong or scheme-less toke
 for a declared Content-Length over max_body_bytes, 422 past max_anchors (tests/service/test_bad_input.py); a
 declared tensor size refused from its header without allocating (tests/reliability/test_decoder_fuzz.py).
 """
+
 from __future__ import annotations
 
 import ast
 import subprocess
 import sys
-from pathlib import Path
 from urllib.parse import quote
 
 import pytest
@@ -21,8 +21,13 @@ from tests.helpers.tiny import ROOT, make_settings
 from tests.helpers.wire import TOKEN, auth, mp
 
 PUBLIC = {  # routes that answer without the token: health, server metadata and operations
-    "GET /v2", "GET /v2/health/live", "GET /v2/health/ready", "GET /v2/models/{model}/ready",
-    "GET /metrics", "GET /v1/stats", "GET /v1/models",
+    "GET /v2",
+    "GET /v2/health/live",
+    "GET /v2/health/ready",
+    "GET /v2/models/{model}/ready",
+    "GET /metrics",
+    "GET /v1/stats",
+    "GET /v1/models",
 }
 CODE_DIRS = ("model", "export", "service", "bench", "deploy", "tests")
 PICKLING = {"pickle", "_pickle", "cPickle", "cloudpickle", "dill", "joblib", "shelve", "marshal"}
@@ -84,22 +89,48 @@ def test_no_pickle_in_any_code_path():
     found = []
     for path in sorted(p for d in CODE_DIRS for p in (ROOT / d).rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             found += [f"{path}: import {n}" for n in names if n.split(".")[0] in PICKLING]
             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
                 if node.func.attr == "load" and isinstance(node.func.value, ast.Name) and node.func.value.id == "torch":
                     found.append(f"{path}:{node.lineno}: torch.load")
-                if any(k.arg == "allow_pickle" and not (isinstance(k.value, ast.Constant) and k.value.value is False) for k in node.keywords):
+                if any(
+                    k.arg == "allow_pickle" and not (isinstance(k.value, ast.Constant) and k.value.value is False)
+                    for k in node.keywords
+                ):
                     found.append(f"{path}:{node.lineno}: allow_pickle not False")
-    tracked = subprocess.run(["git", "ls-files", "*.pkl", "*.pickle", "*.pt", "*.pth", "*.ckpt", "*.joblib"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    tracked = subprocess.run(
+        ["git", "ls-files", "*.pkl", "*.pickle", "*.pt", "*.pth", "*.ckpt", "*.joblib"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    ).stdout.split()
     assert found == [] and tracked == []
 
 
 @pytest.mark.parametrize("shared_memory", [False, True], ids=["default", "shared-memory-on"])
 def test_no_request_reaches_the_filesystem(tiny, shared_memory):
     """With an audit hook on: hostile paths, names and bodies on every route open no file (once warm)."""
-    hostile = ["..%2F..%2Fetc%2Fpasswd", quote("/etc/passwd", safe=""), "wote%00", "..", "~root", quote(str(tiny.model_dir / "wote" / "style"), safe="")]
-    bodies = [mp(), b'{"inputs": {"../../etc/passwd": [[1]]}}', b'{"key": "../../etc/passwd", "byte_size": 8}', b'{"key": "/dev/shm/../../etc/passwd", "byte_size": 8}']
+    hostile = [
+        "..%2F..%2Fetc%2Fpasswd",
+        quote("/etc/passwd", safe=""),
+        "wote%00",
+        "..",
+        "~root",
+        quote(str(tiny.model_dir / "wote" / "style"), safe=""),
+    ]
+    bodies = [
+        mp(),
+        b'{"inputs": {"../../etc/passwd": [[1]]}}',
+        b'{"key": "../../etc/passwd", "byte_size": 8}',
+        b'{"key": "/dev/shm/../../etc/passwd", "byte_size": 8}',
+    ]
     with TestClient(create_app(make_settings(tiny, shared_memory=shared_memory))) as client:
 
         def send_all() -> None:

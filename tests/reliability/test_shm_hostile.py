@@ -3,12 +3,13 @@
 The reference for "nothing was touched" is the process's own /proc view (no descriptor, no mapping of the
 object) and the registry's status; the reference for the answers is the torch model.
 """
+
 from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -73,9 +74,13 @@ def in_background(client: TestClient, path: str, body: dict) -> tuple[threading.
 def v2_with_output_region(inputs: dict[str, np.ndarray], region: str, size: int) -> dict:
     """A V2 JSON request: inputs inline, cost_map placed in `region`, best_anchor in the reply."""
     placed = {"shared_memory_region": region, "shared_memory_byte_size": size}
-    return {"inputs": [{"name": n, "datatype": V2_TYPES[a.dtype.name], "shape": list(a.shape),
-                        "data": a.reshape(-1).tolist()} for n, a in inputs.items()],
-            "outputs": [{"name": "cost_map", "parameters": placed}, {"name": "best_anchor"}]}
+    return {
+        "inputs": [
+            {"name": n, "datatype": V2_TYPES[a.dtype.name], "shape": list(a.shape), "data": a.reshape(-1).tolist()}
+            for n, a in inputs.items()
+        ],
+        "outputs": [{"name": "cost_map", "parameters": placed}, {"name": "best_anchor"}],
+    }
 
 
 def reference_cost_map(tiny, inputs: dict[str, np.ndarray]) -> np.ndarray:
@@ -113,8 +118,9 @@ def test_an_object_of_another_user_is_403_unless_its_uid_is_allowed(tiny, app_cl
         assert register(c, "other-user", path).status_code == 200
 
 
-def test_an_output_region_truncated_mid_request_is_a_400_and_the_server_keeps_serving(app_client, tiny, objects,
-                                                                                       monkeypatch):
+def test_an_output_region_truncated_mid_request_is_a_400_and_the_server_keeps_serving(
+    app_client, tiny, objects, monkeypatch
+):
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=61)
     out = make_object(unique("out"), 1 << 16)
     objects.append(out)
@@ -144,16 +150,25 @@ def test_an_input_region_truncated_after_registering_is_a_400(app_client, tiny, 
     assert register(app_client, "trunc-in", path).status_code == 200
     try:
         os.truncate(path, bev.nbytes // 2)
-        body = {"inputs": [{"name": "bev", "datatype": "FP32", "shape": list(bev.shape),
-                            "parameters": {"shared_memory_region": "trunc-in", "shared_memory_byte_size": bev.nbytes}}]}
+        body = {
+            "inputs": [
+                {
+                    "name": "bev",
+                    "datatype": "FP32",
+                    "shape": list(bev.shape),
+                    "parameters": {"shared_memory_region": "trunc-in", "shared_memory_byte_size": bev.nbytes},
+                }
+            ]
+        }
         r = app_client.post("/v2/models/wote/infer", json=body)
         assert r.status_code == 400 and "truncated" in r.json()["error"], r.text
     finally:
         app_client.post("/v2/systemsharedmemory/region/trunc-in/unregister")
 
 
-def test_unregister_in_flight_is_409_for_an_output_and_the_write_is_not_redirected(app_client, tiny, objects,
-                                                                                   monkeypatch):
+def test_unregister_in_flight_is_409_for_an_output_and_the_write_is_not_redirected(
+    app_client, tiny, objects, monkeypatch
+):
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=63)
     first, second = make_object(unique("a"), 1 << 16), make_object(unique("b"), 1 << 16)
     objects.extend([first, second])

@@ -1,4 +1,5 @@
 """The soak bench in miniature (seconds, tiny graphs): its numbers add up, zero errors, and the stats window stays bounded."""
+
 from __future__ import annotations
 
 import json
@@ -10,11 +11,22 @@ import pytest
 from bench import soak
 from service.metrics import Window
 
-pytestmark = pytest.mark.skipif(shutil.which("wrk") is None, reason="the soak drives wrk: `make bench-deps` installs it")
+pytestmark = pytest.mark.skipif(
+    shutil.which("wrk") is None, reason="the soak drives wrk: `make bench-deps` installs it"
+)
 
 
 def test_short_soak_has_no_errors_and_consistent_figures(tiny, tmp_path):
-    opts = soak.Options(connections=8, duration_s=4.0, slice_s=2.0, warmup_s=1.0, rss_every_s=0.25, model_dir=tiny.model_dir, out=tmp_path, command=("soak", "--smoke"))
+    opts = soak.Options(
+        connections=8,
+        duration_s=4.0,
+        slice_s=2.0,
+        warmup_s=1.0,
+        rss_every_s=0.25,
+        model_dir=tiny.model_dir,
+        out=tmp_path,
+        command=("soak", "--smoke"),
+    )
     result = soak.run(opts)
     saved = json.loads((tmp_path / "soak.json").read_text())
     assert saved["errors"] == 0 and saved["passed"] is True and (tmp_path / "soak.png").stat().st_size > 0

@@ -2,6 +2,7 @@
 on both workers), metrics and /v1/stats merged across the workers, unregister seen by all, and SIGTERM to the
 supervisor drains every worker (uploads in progress answered) and exits 0.
 The references: the torch model for the answers, the count of requests the test made for the metrics."""
+
 from __future__ import annotations
 
 import os
@@ -27,15 +28,22 @@ from tests.helpers.wire import msgpack_body
 
 WORKERS = 2
 FRESH = 16  # requests, each on a new connection: all on one worker has odds 2**-15
-ENV = {"PLANS_MODELS": "wote", "PLANS_SHARED_MEMORY": "true", "PLANS_THREADS": "1", "PLANS_DRAIN_TIMEOUT_S": "5",
-       "PLANS_GRPC_PORT": "0"}
+ENV = {
+    "PLANS_MODELS": "wote",
+    "PLANS_SHARED_MEMORY": "true",
+    "PLANS_THREADS": "1",
+    "PLANS_DRAIN_TIMEOUT_S": "5",
+    "PLANS_GRPC_PORT": "0",
+}
 
 
 def workers_listening(srv: bench_server.Server) -> int:
     """How many of the supervisor's children listen on the server's port."""
     children = psutil.Process(srv.proc.pid).children()
-    return sum(any(c.status == psutil.CONN_LISTEN and c.laddr.port == srv.port for c in p.net_connections("tcp"))
-               for p in children)
+    return sum(
+        any(c.status == psutil.CONN_LISTEN and c.laddr.port == srv.port for c in p.net_connections("tcp"))
+        for p in children
+    )
 
 
 def fresh_post(url: str, body: bytes) -> httpx.Response:
@@ -45,14 +53,29 @@ def fresh_post(url: str, body: bytes) -> httpx.Response:
 
 def wote_requests(url: str) -> float:
     families = text_string_to_metric_families(httpx.get(f"{url}/metrics", timeout=10).text)
-    return sum(s.value for f in families for s in f.samples
-               if s.name == "plans_request_total" and s.labels == {"model": "wote", "status": "200"})
+    return sum(
+        s.value
+        for f in families
+        for s in f.samples
+        if s.name == "plans_request_total" and s.labels == {"model": "wote", "status": "200"}
+    )
 
 
 def test_two_workers_share_regions_metrics_and_stats_and_drain_to_0(tiny, tmp_path):
     port = bench_server.free_port()
-    cmd = [sys.executable, "-m", "service.cli", "--host", bench_server.HOST, "--port", str(port),
-           "--workers", str(WORKERS), "--log-level", "warning"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "--host",
+        bench_server.HOST,
+        "--port",
+        str(port),
+        "--workers",
+        str(WORKERS),
+        "--log-level",
+        "warning",
+    ]
     env = bench_server.SERVICE_DEFAULTS | ENV | {"PLANS_MODEL_DIR": str(tiny.model_dir)}
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=70)
     want = torch_reference(tiny.models["wote"], "learned", dict(inputs, lam=np.ones(1, np.float32)))["fused_scores"]
@@ -65,8 +88,11 @@ def test_two_workers_share_regions_metrics_and_stats_and_drain_to_0(tiny, tmp_pa
                 assert time.monotonic() < deadline, log.read_text()[-2000:]
                 time.sleep(0.2)
             url = f"{srv.url}/v1/models/wote/predict"
-            r = httpx.post(f"{srv.url}/v2/systemsharedmemory/region/{memory.name}/register",
-                           json={"key": "/" + memory.name, "byte_size": memory.size}, timeout=10)
+            r = httpx.post(
+                f"{srv.url}/v2/systemsharedmemory/region/{memory.name}/register",
+                json={"key": "/" + memory.name, "byte_size": memory.size},
+                timeout=10,
+            )
             assert r.status_code == 200, r.text
             body = msgpack.packb({"inputs": put(memory, inputs)}, use_bin_type=True)
             answers = [fresh_post(url, body) for _ in range(FRESH)]

@@ -1,4 +1,5 @@
 """Every malformed request gets the contract's 4xx and a JSON message naming the field; the server keeps serving."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,7 +34,11 @@ def strict_client(tiny):
         yield c
 
 
-@pytest.mark.parametrize("headers", [MSG, auth("wrong-token-wrong-token"), {**MSG, "Authorization": TOKEN}], ids=["none", "wrong", "no-scheme"])
+@pytest.mark.parametrize(
+    "headers",
+    [MSG, auth("wrong-token-wrong-token"), {**MSG, "Authorization": TOKEN}],
+    ids=["none", "wrong", "no-scheme"],
+)
 def test_missing_or_wrong_token_is_401(strict_client, headers):
     r = strict_client.post("/v1/models/wote/predict", content=mp(), headers=headers)
     assert r.status_code == 401 and "Authorization" in r.json()["error"]

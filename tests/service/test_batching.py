@@ -1,5 +1,6 @@
 """Micro-batching: concurrent requests share engine calls yet each gets its own answer; limits answer 503/504;
 a failing engine call answers 500 to its own request only."""
+
 from __future__ import annotations
 
 import asyncio
@@ -25,12 +26,17 @@ def counter(url: str, name: str) -> float:
 
 def test_concurrent_distinct_requests_each_get_their_own_answer(server, tiny):
     cases = [dict(batch=1 + i % 3, anchors=(8, 16)[i % 2], seed=100 + i, history=i % 5 == 0) for i in range(40)]
-    requests = [(make_inputs(tiny.configs["wote"], **c), "rule" if i % 3 == 0 else "learned", 0.25 * (i % 4)) for i, c in enumerate(cases)]
+    requests = [
+        (make_inputs(tiny.configs["wote"], **c), "rule" if i % 3 == 0 else "learned", 0.25 * (i % 4))
+        for i, c in enumerate(cases)
+    ]
     execs_before = counter(server, "plans_inference_exec_count_total")
 
     async def send_all():
         async with AsyncClient(server) as client:
-            return await asyncio.gather(*[client.predict("wote", **x, cost_source=s, lam=lam) for x, s, lam in requests])
+            return await asyncio.gather(
+                *[client.predict("wote", **x, cost_source=s, lam=lam) for x, s, lam in requests]
+            )
 
     answers = asyncio.run(send_all())
     engines = {g: Engine(tiny.model_dir / "wote" / f"{g}.onnx", warmup=False) for g in ("style", "learned", "rule")}
@@ -50,7 +56,9 @@ def api(tiny):
 
 
 def job(api: ModelAPI, tiny, seed: int, anchors: int = 16):
-    return api.decode(make_inputs(tiny.configs["wote"], batch=1, anchors=anchors, seed=seed), Params(outputs=("fused_scores",)))
+    return api.decode(
+        make_inputs(tiny.configs["wote"], batch=1, anchors=anchors, seed=seed), Params(outputs=("fused_scores",))
+    )
 
 
 def run(coro_fn, api: ModelAPI, limits: BatchLimits):

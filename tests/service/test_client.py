@@ -1,6 +1,7 @@
 """The Python client helps: a misspelt argument is refused before sending, float64 arrays are cast as the server
 casts nested lists, every transport failure is a PredictError naming the URL and the cause, and the URL forms
 `host:port` and `.../v1` reach the server."""
+
 from __future__ import annotations
 
 import asyncio

@@ -1,5 +1,6 @@
 """v1 JSON answers in kind: nested lists in, nested lists out; base64 tensors in, base64 out; `output_format`
 chooses; V2 refuses it (its JSON answers are lists already)."""
+
 from __future__ import annotations
 
 import base64
@@ -58,8 +59,10 @@ def test_output_format_base64_turns_lists_in_into_base64_out(client, wote):
 @pytest.mark.parametrize("value", ["lists", 1, None])
 def test_an_unknown_output_format_is_a_400_naming_the_parameter(client, wote, value):
     inputs, _ = wote
-    r = client.post("/v1/models/wote/predict", json={"inputs": {n: a.tolist() for n, a in inputs.items()},
-                                                     "parameters": {"output_format": value}})
+    r = client.post(
+        "/v1/models/wote/predict",
+        json={"inputs": {n: a.tolist() for n, a in inputs.items()}, "parameters": {"output_format": value}},
+    )
     assert r.status_code == 400
     assert r.json()["error"].startswith("parameters.output_format: expected one of base64, list")
 
@@ -67,8 +70,12 @@ def test_an_unknown_output_format_is_a_400_naming_the_parameter(client, wote, va
 def test_v2_refuses_output_format_as_an_unknown_parameter(client, wote):
     inputs, _ = wote
     v2_types = {"float32": "FP32", "uint8": "UINT8"}
-    body = {"inputs": [{"name": n, "datatype": v2_types[a.dtype.name], "shape": list(a.shape),
-                        "data": a.reshape(-1).tolist()} for n, a in inputs.items()],
-            "parameters": {"output_format": "list"}}
+    body = {
+        "inputs": [
+            {"name": n, "datatype": v2_types[a.dtype.name], "shape": list(a.shape), "data": a.reshape(-1).tolist()}
+            for n, a in inputs.items()
+        ],
+        "parameters": {"output_format": "list"},
+    }
     r = client.post("/v2/models/wote/infer", json=body)
     assert r.status_code == 400 and "output_format" in r.json()["error"], r.text

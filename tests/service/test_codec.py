@@ -1,4 +1,5 @@
 """The v1 and V2 wire codecs against numpy's own byte layout and hand-built bodies."""
+
 from __future__ import annotations
 
 import base64
@@ -36,7 +37,15 @@ def test_nested_lists_decode_as_float64_for_the_model_to_cast():
     assert arr.dtype == np.float64 and arr.tolist() == [[1, 2], [3, 4.5]]
 
 
-@pytest.mark.parametrize("accept,expected", [(None, codec.JSON), ("application/msgpack", codec.MSGPACK), ("text/html, application/msgpack;q=0.9", codec.MSGPACK), ("*/*", codec.JSON)])
+@pytest.mark.parametrize(
+    "accept,expected",
+    [
+        (None, codec.JSON),
+        ("application/msgpack", codec.MSGPACK),
+        ("text/html, application/msgpack;q=0.9", codec.MSGPACK),
+        ("*/*", codec.JSON),
+    ],
+)
 def test_response_format_follows_accept_else_request(accept, expected):
     assert codec.response_format(accept, codec.JSON) == expected
 
@@ -58,19 +67,26 @@ def v2_body(inputs: list[tuple[str, np.ndarray, bool]], parameters: dict | None 
 
 def test_v2_request_mixes_binary_and_json_inputs():
     a, b = np.arange(6, dtype=np.float32).reshape(2, 3), np.arange(4, dtype=np.uint8).reshape(1, 4)
-    body, length = v2_body([("a", a, True), ("b", b, False)], {"lambda": 0.3, "binary_data_output": True, "priority": 1})
+    body, length = v2_body(
+        [("a", a, True), ("b", b, False)], {"lambda": 0.3, "binary_data_output": True, "priority": 1}
+    )
     req = kserve.parse_infer(body, length, max_bytes=1 << 20)
-    assert np.array_equal(req.arrays["a"], a) and np.array_equal(req.arrays["b"], b) and req.arrays["b"].dtype == np.uint8
+    assert (
+        np.array_equal(req.arrays["a"], a) and np.array_equal(req.arrays["b"], b) and req.arrays["b"].dtype == np.uint8
+    )
     assert req.parameters == {"lambda": 0.3} and req.binary_default and req.outputs is None
 
 
-@pytest.mark.parametrize("mutate,status,text", [
-    (lambda body, n: (body, str(len(body) + 1)), 400, "Inference-Header-Content-Length"),
-    (lambda body, n: (body + b"\0", n), 400, "binary bytes after"),
-    (lambda body, n: (body[:-1], n), 400, "binary_data_size"),
-    (lambda body, n: (body.replace(b'"FP32"', b'"FP64"'), n), 422, "datatype"),
-    (lambda body, n: (body.replace(b'"name": "b"', b'"name": "a"'), n), 400, "given twice"),
-])
+@pytest.mark.parametrize(
+    "mutate,status,text",
+    [
+        (lambda body, n: (body, str(len(body) + 1)), 400, "Inference-Header-Content-Length"),
+        (lambda body, n: (body + b"\0", n), 400, "binary bytes after"),
+        (lambda body, n: (body[:-1], n), 400, "binary_data_size"),
+        (lambda body, n: (body.replace(b'"FP32"', b'"FP64"'), n), 422, "datatype"),
+        (lambda body, n: (body.replace(b'"name": "b"', b'"name": "a"'), n), 400, "given twice"),
+    ],
+)
 def test_v2_size_and_header_mismatches_are_4xx(mutate, status, text):
     body, length = v2_body([("a", np.zeros((2, 3), np.float32), True), ("b", np.zeros(2, np.float32), True)])
     body, length = mutate(body, length)

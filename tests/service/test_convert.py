@@ -1,4 +1,5 @@
 """The hot path's conversions agree with numpy's own: the ORT Cast with astype bit for bit, all_finite with isfinite."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,7 +46,16 @@ def test_all_finite_agrees_with_isfinite_on_any_bits(dtype):
     bits = rng.integers(0, 1 << 63, 6000, dtype=np.uint64).astype(UINT[size]).view(dtype)
     for chunk in np.split(bits, 1000):
         assert all_finite(chunk) == bool(np.isfinite(chunk).all())
-    for special in (np.nan, -np.nan, np.inf, -np.inf, np.finfo(dtype).max, -np.finfo(dtype).max, np.finfo(dtype).smallest_subnormal, -0.0):
+    for special in (
+        np.nan,
+        -np.nan,
+        np.inf,
+        -np.inf,
+        np.finfo(dtype).max,
+        -np.finfo(dtype).max,
+        np.finfo(dtype).smallest_subnormal,
+        -0.0,
+    ):
         arr = rng.normal(size=(3, 5)).astype(dtype)
         arr[2, 1] = special
         assert all_finite(arr) == bool(np.isfinite(arr).all()), special

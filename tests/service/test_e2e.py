@@ -1,4 +1,5 @@
 """End to end on a real uvicorn server: the Python client, JSON, tritonclient V2 (binary and JSON), render, metrics."""
+
 from __future__ import annotations
 
 import io
@@ -30,13 +31,22 @@ def test_python_client_matches_torch_and_raises_on_error(server, tiny):
 
 def test_json_over_http_with_server_timing(server, tiny):
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=21)
-    r = httpx.post(f"{server}/v1/models/wote/predict", json={"inputs": {n: a.tolist() for n, a in inputs.items()}, "parameters": {"outputs": ["best_anchor"], "output_format": "base64"}})
+    r = httpx.post(
+        f"{server}/v1/models/wote/predict",
+        json={
+            "inputs": {n: a.tolist() for n, a in inputs.items()},
+            "parameters": {"outputs": ["best_anchor"], "output_format": "base64"},
+        },
+    )
     assert r.status_code == 200 and r.headers["content-type"] == "application/json"
     assert "total;dur=" in r.headers["server-timing"]
     feeds = dict(inputs, lam=np.ones(1, np.float32))
     want = torch_reference(tiny.models["wote"], "learned", feeds)["best_anchor"]
     assert r.json()["outputs"]["best_anchor"]["shape"] == [1]
-    assert np.frombuffer(__import__("base64").b64decode(r.json()["outputs"]["best_anchor"]["data"]), "<i8").tolist() == want.tolist()
+    assert (
+        np.frombuffer(__import__("base64").b64decode(r.json()["outputs"]["best_anchor"]["data"]), "<i8").tolist()
+        == want.tolist()
+    )
 
 
 def triton_inputs(arrays: dict[str, np.ndarray], binary: bool) -> list[triton.InferInput]:
@@ -58,12 +68,23 @@ def test_tritonclient_health_metadata_and_infer_binary_and_json(server, tiny):
     feeds = dict(inputs, lam=np.full(2, 0.5, np.float32))
     want = torch_reference(tiny.models["wote"], "residual", feeds)
     for binary in (True, False):
-        outputs = [triton.InferRequestedOutput(n, binary_data=binary) for n in ("fused_scores", "best_anchor", "cost_map")]
-        result = client.infer("wote", triton_inputs(inputs, binary), outputs=outputs, parameters={"cost_source": "residual", "lambda": 0.5})
+        outputs = [
+            triton.InferRequestedOutput(n, binary_data=binary) for n in ("fused_scores", "best_anchor", "cost_map")
+        ]
+        result = client.infer(
+            "wote",
+            triton_inputs(inputs, binary),
+            outputs=outputs,
+            parameters={"cost_source": "residual", "lambda": 0.5},
+        )
         for name in ("fused_scores", "best_anchor", "cost_map"):
             np.testing.assert_allclose(result.as_numpy(name), want[name], atol=1e-4, err_msg=f"{name} binary={binary}")
     default = client.infer("wote", triton_inputs(inputs, True))  # no outputs named: every default output, binary
-    np.testing.assert_allclose(default.as_numpy("anchor_cost"), torch_reference(tiny.models["wote"], "learned", dict(inputs, lam=np.ones(2, np.float32)))["anchor_cost"], atol=1e-4)
+    np.testing.assert_allclose(
+        default.as_numpy("anchor_cost"),
+        torch_reference(tiny.models["wote"], "learned", dict(inputs, lam=np.ones(2, np.float32)))["anchor_cost"],
+        atol=1e-4,
+    )
     client.close()
 
 
@@ -82,11 +103,17 @@ def test_tritonclient_sees_the_4xx_message(server, tiny):
 def test_render_returns_a_png_of_four_panels(server, tiny):
     for model in ("wote", "resworld"):
         cfg = tiny.configs[model]
-        r = httpx.post(f"{server}/v1/models/{model}/render", content=msgpack_body(make_inputs(cfg, batch=1, seed=24)), headers={"Content-Type": "application/msgpack"})
+        r = httpx.post(
+            f"{server}/v1/models/{model}/render",
+            content=msgpack_body(make_inputs(cfg, batch=1, seed=24)),
+            headers={"Content-Type": "application/msgpack"},
+        )
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
         img = Image.open(io.BytesIO(r.content))
         img.load()
-        assert img.format == "PNG" and img.width >= 512 and img.height >= 512  # 2 x 2 panels of 256+ px (test_render.py)
+        assert (
+            img.format == "PNG" and img.width >= 512 and img.height >= 512
+        )  # 2 x 2 panels of 256+ px (test_render.py)
 
 
 def test_metrics_parse_and_count_requests_and_stats_summarize(server, tiny):
@@ -94,10 +121,23 @@ def test_metrics_parse_and_count_requests_and_stats_summarize(server, tiny):
         for seed in range(3):
             client.predict("wote", **make_inputs(tiny.configs["wote"], batch=2, seed=30 + seed))
     families = {f.name: f for f in text_string_to_metric_families(httpx.get(f"{server}/metrics").text)}
-    for name in ("plans_request", "plans_inference_count", "plans_queue_duration_seconds", "plans_compute_duration_seconds",
-                 "plans_request_duration_seconds", "plans_batch_size", "plans_inflight_requests", "plans_inferences_per_second", "plans_cost_map_mean"):
+    for name in (
+        "plans_request",
+        "plans_inference_count",
+        "plans_queue_duration_seconds",
+        "plans_compute_duration_seconds",
+        "plans_request_duration_seconds",
+        "plans_batch_size",
+        "plans_inflight_requests",
+        "plans_inferences_per_second",
+        "plans_cost_map_mean",
+    ):
         assert name in families, name
-    ok = [s for s in families["plans_request"].samples if s.name == "plans_request_total" and s.labels == {"model": "wote", "status": "200"}]
+    ok = [
+        s
+        for s in families["plans_request"].samples
+        if s.name == "plans_request_total" and s.labels == {"model": "wote", "status": "200"}
+    ]
     assert ok and ok[0].value >= 3
     channels = {s.labels["channel"] for s in families["plans_cost_map_mean"].samples if s.labels.get("model") == "wote"}
     assert channels == {"dynamic", "offroad", "static", "drivability"}

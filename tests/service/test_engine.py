@@ -1,5 +1,6 @@
 """The ONNX Runtime engine on a hand-built graph: signature, metadata, numpy reference, IO binding,
 the provider it really runs on, and clear errors for bad model files."""
+
 from __future__ import annotations
 
 import ast
@@ -49,7 +50,9 @@ def tiny_scorer(path: Path) -> Path:
         helper.make_node("Add", ["scores", "scaled"], ["fused_scores"]),
         helper.make_node("ArgMax", ["fused_scores"], ["best_anchor"], axis=1, keepdims=0),
     ]
-    model = helper.make_model(helper.make_graph(nodes, "tiny", inputs, outputs, [axes, one]), opset_imports=[helper.make_opsetid("", 18)])
+    model = helper.make_model(
+        helper.make_graph(nodes, "tiny", inputs, outputs, [axes, one]), opset_imports=[helper.make_opsetid("", 18)]
+    )
     for key, value in {"preset": "wote", "graph": "learned", "variant": "fp32", "config": json.dumps(CONFIG)}.items():
         model.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(model, full_check=True)
@@ -60,7 +63,11 @@ def tiny_scorer(path: Path) -> Path:
 def reference(feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The same computation in float64 numpy."""
     fused = feeds["scores"] + feeds["lam"][:, None] * feeds["anchors"].astype(np.float64).sum(axis=(2, 3))
-    return {"cost_map": 1.0 / (1.0 + np.exp(-feeds["bev"].astype(np.float64))), "fused_scores": fused, "best_anchor": fused.argmax(axis=1)}
+    return {
+        "cost_map": 1.0 / (1.0 + np.exp(-feeds["bev"].astype(np.float64))),
+        "fused_scores": fused,
+        "best_anchor": fused.argmax(axis=1),
+    }
 
 
 def random_feeds(batch: int, anchors: int, seed: int) -> dict[str, np.ndarray]:
@@ -88,7 +95,10 @@ def model_path(tmp_path_factory) -> Path:
 def test_signature_and_metadata_come_from_the_file(model_path):
     engine = Engine(model_path)
     assert list(engine.inputs) == ["bev", "anchors", "scores", "lam"]
-    assert engine.inputs["anchors"].shape == (None, None, 4, 2) and engine.inputs["anchors"].dim_names[:2] == ("batch", "anchors")
+    assert engine.inputs["anchors"].shape == (None, None, 4, 2) and engine.inputs["anchors"].dim_names[:2] == (
+        "batch",
+        "anchors",
+    )
     assert engine.outputs["best_anchor"].dtype == "int64"
     assert (engine.preset, engine.graph, engine.config) == ("wote", "learned", CONFIG)
     assert engine.example_feeds(batch=3)["scores"].shape == (3, CONFIG["num_anchors"])
@@ -137,16 +147,29 @@ def test_providers_the_build_lacks_are_skipped_in_order():
     available = ort.get_available_providers()
     assert select_providers(["NoSuchExecutionProvider", CPU]) == [CPU]
     assert select_providers(["NoSuchExecutionProvider"]) == [CPU]
-    runs = [p for p in (TENSORRT, CUDA, CPU) if p in available
-            and p in ort.InferenceSession(PROBE_GRAPH, providers=[p]).get_providers()]  # ORT's own answer
+    runs = [
+        p
+        for p in (TENSORRT, CUDA, CPU)
+        if p in available and p in ort.InferenceSession(PROBE_GRAPH, providers=[p]).get_providers()
+    ]  # ORT's own answer
     assert select_providers([TENSORRT, CUDA, CPU]) == runs
 
 
 def test_provider_options_carry_the_cuda_and_tensorrt_settings(tmp_path):
-    options = ProviderOptions(cudnn_conv_algo_search="EXHAUSTIVE", cuda_graph=True, trt_fp16=True, trt_cache_dir=str(tmp_path))
-    assert options.for_provider(CUDA) == {"device_id": "0", "cudnn_conv_algo_search": "EXHAUSTIVE", "enable_cuda_graph": "1"}
+    options = ProviderOptions(
+        cudnn_conv_algo_search="EXHAUSTIVE", cuda_graph=True, trt_fp16=True, trt_cache_dir=str(tmp_path)
+    )
+    assert options.for_provider(CUDA) == {
+        "device_id": "0",
+        "cudnn_conv_algo_search": "EXHAUSTIVE",
+        "enable_cuda_graph": "1",
+    }
     trt = options.for_provider(TENSORRT)
-    assert trt["trt_fp16_enable"] == "True" and trt["trt_engine_cache_enable"] == "True" and trt["trt_engine_cache_path"] == str(tmp_path)
+    assert (
+        trt["trt_fp16_enable"] == "True"
+        and trt["trt_engine_cache_enable"] == "True"
+        and trt["trt_engine_cache_path"] == str(tmp_path)
+    )
     assert "trt_engine_cache_path" not in ProviderOptions().for_provider(TENSORRT)
     assert options.for_provider(CPU) == {}
     with pytest.raises(ValueError, match="cudnn_conv_algo_search"):

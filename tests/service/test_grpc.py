@@ -3,12 +3,13 @@
 The HTTP route (itself checked against torch in test_e2e) is the reference: over gRPC the same call must give the
 same arrays, the same error message under the matching code, and the same shared-memory registry.
 """
+
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import grpc
 import httpx
@@ -35,8 +36,15 @@ AUTH = {"authorization": f"Bearer {TOKEN}"}
 V2 = {"float32": "FP32", "float16": "FP16", "uint8": "UINT8", "int64": "INT64"}
 SOURCES = [("wote", "learned"), ("wote", "rule"), ("wote", "residual"), ("resworld", "learned")]
 # what each HTTP status must be over gRPC: written out here, not read from service.grpc.status
-CODE_OF_HTTP = {"400": "INVALID_ARGUMENT", "401": "UNAUTHENTICATED", "404": "NOT_FOUND", "413": "RESOURCE_EXHAUSTED",
-                "422": "INVALID_ARGUMENT", "503": "UNAVAILABLE", "504": "DEADLINE_EXCEEDED"}
+CODE_OF_HTTP = {
+    "400": "INVALID_ARGUMENT",
+    "401": "UNAUTHENTICATED",
+    "404": "NOT_FOUND",
+    "413": "RESOURCE_EXHAUSTED",
+    "422": "INVALID_ARGUMENT",
+    "503": "UNAVAILABLE",
+    "504": "DEADLINE_EXCEEDED",
+}
 
 
 def auth() -> dict[str, str]:
@@ -79,10 +87,20 @@ def tensors(module, arrays: dict[str, np.ndarray]) -> list:
 def both_answers(pair, model: str, arrays: dict, parameters: dict, outputs: list[str]) -> tuple[dict, dict]:
     """The same call over HTTP (binary) and gRPC: {output: array} from each."""
     http, grpc_addr = pair
-    h = th.InferenceServerClient(http).infer(model, tensors(th, arrays), parameters=parameters, headers=auth(),
-                                             outputs=[th.InferRequestedOutput(n) for n in outputs])
-    g = tg.InferenceServerClient(grpc_addr).infer(model, tensors(tg, arrays), parameters=parameters, headers=auth(),
-                                                  outputs=[tg.InferRequestedOutput(n) for n in outputs])
+    h = th.InferenceServerClient(http).infer(
+        model,
+        tensors(th, arrays),
+        parameters=parameters,
+        headers=auth(),
+        outputs=[th.InferRequestedOutput(n) for n in outputs],
+    )
+    g = tg.InferenceServerClient(grpc_addr).infer(
+        model,
+        tensors(tg, arrays),
+        parameters=parameters,
+        headers=auth(),
+        outputs=[tg.InferRequestedOutput(n) for n in outputs],
+    )
     return {n: h.as_numpy(n) for n in outputs}, {n: g.as_numpy(n) for n in outputs}
 
 
@@ -101,14 +119,16 @@ def http_failure(call) -> tuple[str, str]:
 
 # -- the interface ---------------------------------------------------------------------------------------
 def test_committed_descriptor_is_what_protoc_makes_of_the_proto():
-    assert regenerate.render(regenerate.compile_proto()) == regenerate.TARGET.read_text(), \
+    assert regenerate.render(regenerate.compile_proto()) == regenerate.TARGET.read_text(), (
         "service/grpc/descriptor.py is stale: run python -m service.grpc.regenerate"
+    )
 
 
 def _fields(msg) -> dict:
     """name -> (number, type, label, type name) of a message's fields, nested messages under their names."""
     return {f.name: (f.number, f.type, f.label, f.type_name.split(".")[-1]) for f in msg.field} | {
-        n.name: _fields(n) for n in msg.nested_type}
+        n.name: _fields(n) for n in msg.nested_type
+    }
 
 
 def _contained(ours: dict, theirs: dict) -> bool:
@@ -185,8 +205,12 @@ def test_outputs_parameter_and_float16_output_dtype(both, tiny):
     arrays = make_inputs(tiny.configs["wote"], batch=1, seed=6)
     client = tg.InferenceServerClient(both[1])
     full = client.infer("wote", tensors(tg, arrays), headers=auth())
-    half = client.infer("wote", tensors(tg, arrays), headers=auth(),
-                        parameters={"outputs": "anchor_cost,best_anchor", "output_dtype": "float16"})
+    half = client.infer(
+        "wote",
+        tensors(tg, arrays),
+        headers=auth(),
+        parameters={"outputs": "anchor_cost,best_anchor", "output_dtype": "float16"},
+    )
     assert [o.name for o in half.get_response().outputs] == ["anchor_cost", "best_anchor"]
     assert half.get_output("anchor_cost").datatype == "FP16"
     np.testing.assert_array_equal(half.as_numpy("anchor_cost"), full.as_numpy("anchor_cost").astype(np.float16))
@@ -227,8 +251,16 @@ def test_grpc_calls_count_in_the_shared_metrics(both, tiny):
 
 
 # -- errors ------------------------------------------------------------------------------------------------
-BAD = ("wrong shape", "wrong dtype", "non-finite", "unknown input", "missing input", "unknown parameter",
-       "unknown cost source", "unknown output")
+BAD = (
+    "wrong shape",
+    "wrong dtype",
+    "non-finite",
+    "unknown input",
+    "missing input",
+    "unknown parameter",
+    "unknown cost source",
+    "unknown output",
+)
 
 
 def _bad_case(cfg, case: str) -> tuple[dict, dict]:
@@ -253,10 +285,14 @@ def test_bad_input_gets_the_http_message_under_the_matching_code(both, tiny, cas
     h_parameters = dict(parameters)
     if "outputs" in h_parameters:  # a list over HTTP
         h_parameters["outputs"] = h_parameters["outputs"].split(",")
-    status, h_message = http_failure(lambda: th.InferenceServerClient(http).infer(
-        "wote", tensors(th, arrays), parameters=h_parameters, headers=auth()))
-    code, g_message = grpc_failure(lambda: tg.InferenceServerClient(addr).infer(
-        "wote", tensors(tg, arrays), parameters=parameters, headers=auth()))
+    status, h_message = http_failure(
+        lambda: th.InferenceServerClient(http).infer(
+            "wote", tensors(th, arrays), parameters=h_parameters, headers=auth()
+        )
+    )
+    code, g_message = grpc_failure(
+        lambda: tg.InferenceServerClient(addr).infer("wote", tensors(tg, arrays), parameters=parameters, headers=auth())
+    )
     assert code == CODE_OF_HTTP[status] and g_message == h_message
 
 
@@ -370,8 +406,9 @@ def test_shared_memory_over_grpc_shares_the_http_registry(both, tiny):
         reply = g.infer("wote", placed, outputs=requested, parameters={"cost_source": "residual"}, headers=auth())
         assert len(reply.get_response().raw_output_contents) == 0
         cost_map = triton_shm.get_contents_as_numpy(outputs_h, np.float32, want["cost_map"].shape)
-        fused = triton_shm.get_contents_as_numpy(outputs_h, np.float32, want["fused_scores"].shape,
-                                                 want["cost_map"].nbytes)
+        fused = triton_shm.get_contents_as_numpy(
+            outputs_h, np.float32, want["fused_scores"].shape, want["cost_map"].nbytes
+        )
         np.testing.assert_array_equal(cost_map, want["cost_map"])
         np.testing.assert_array_equal(fused, want["fused_scores"])
         g.unregister_system_shared_memory(headers=auth())
@@ -384,7 +421,8 @@ def test_shared_memory_over_grpc_shares_the_http_registry(both, tiny):
 def test_shared_memory_misuse_is_invalid_argument_or_not_found(both):
     client = tg.InferenceServerClient(both[1])
     code, message = grpc_failure(
-        lambda: client.register_system_shared_memory("x", "/plans_no_such_object", 64, headers=auth()))
+        lambda: client.register_system_shared_memory("x", "/plans_no_such_object", 64, headers=auth())
+    )
     assert code == "PERMISSION_DENIED" and "key" in message  # a missing object is refused as a foreign one (403)
     code, message = grpc_failure(lambda: client.get_system_shared_memory_status("never-registered", headers=auth()))
     assert code == "NOT_FOUND" and "never-registered" in message

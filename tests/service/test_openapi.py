@@ -1,6 +1,7 @@
 """/docs and /redoc work offline; the OpenAPI document tells the truth: the real `{"error": ...}` model for every
 status a route answers, response schemas, the bearer scheme exactly where the token is checked; no error echoes
 a secret."""
+
 from __future__ import annotations
 
 import json

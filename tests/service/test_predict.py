@@ -1,4 +1,5 @@
 """v1 predict answers equal the torch graphs they were exported from, in every wire form and parameter."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -49,7 +50,10 @@ def test_resworld_gru_style_from_history_matches_torch(client, tiny):
 def test_omitted_scores_are_zeros_and_heading_is_ignored(client, tiny):
     inputs = make_inputs(tiny.configs["wote"], batch=2, seed=4)
     explicit = dict(inputs, scores=np.zeros_like(inputs["scores"]))
-    headed = dict(inputs, anchors=np.concatenate([inputs["anchors"], np.full(inputs["anchors"].shape[:-1] + (1,), 2.5, np.float32)], -1))
+    headed = dict(
+        inputs,
+        anchors=np.concatenate([inputs["anchors"], np.full(inputs["anchors"].shape[:-1] + (1,), 2.5, np.float32)], -1),
+    )
     del headed["scores"]
     a = outputs_of(post(client, "wote", explicit))
     b = outputs_of(post(client, "wote", headed))

@@ -1,6 +1,7 @@
 """Startup on this machine: the default providers are those that can run here, so a real `plans-serve` prints no
 ONNX Runtime error; CUDA asked for where there is none is one warning line; a refused startup is one line and
 exit 3; no settings error echoes the token; a script without its argument prints a usage line."""
+
 from __future__ import annotations
 
 import os
@@ -21,17 +22,24 @@ ORT_NOISE = ("EP Error", "Failed to load library", "Failed to create", "Tracebac
 
 
 def test_the_probe_graph_is_the_identity_graph_onnx_builds():
-    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "probe",
-                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["x"], ["y"])],
+        "probe",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8)
     onnx.checker.check_model(model)
     assert model.SerializeToString() == engine.PROBE_GRAPH
 
 
 def test_default_providers_are_those_onnx_runtime_really_runs_here():
-    runs = [p for p in engine.DEFAULT_PROVIDERS if p in ort.get_available_providers()
-            and p in ort.InferenceSession(engine.PROBE_GRAPH, providers=[p]).get_providers()]  # ORT's own answer
+    runs = [
+        p
+        for p in engine.DEFAULT_PROVIDERS
+        if p in ort.get_available_providers()
+        and p in ort.InferenceSession(engine.PROBE_GRAPH, providers=[p]).get_providers()
+    ]  # ORT's own answer
     assert engine.usable_providers() == runs and runs[-1] == engine.CPU
 
 
@@ -85,8 +93,14 @@ def test_a_refused_startup_is_one_line_and_exit_3(tmp_path):
 
 def test_no_settings_error_echoes_the_token():
     token = "short-s3cret"  # under 16 characters: refused
-    done = subprocess.run([sys.executable, "-m", "service.cli"], capture_output=True, text=True, cwd=ROOT,
-                          env=clean_env(PLANS_API_TOKEN=token), timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "service.cli"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=clean_env(PLANS_API_TOKEN=token),
+        timeout=60,
+    )
     out = done.stdout + done.stderr
     assert done.returncode != 0 and "PLANS_API_TOKEN must be at least 16 characters" in out and token not in out, out
     assert len(out.strip().splitlines()) == 1, out

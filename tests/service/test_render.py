@@ -1,5 +1,6 @@
 """The render PNG: each channel and trajectory where the ego frame puts it, colour bars, the ego box, the chosen
 and native anchors, the exit marks on the grid's edge; colours against matplotlib's own colormaps."""
+
 from __future__ import annotations
 
 import io
@@ -68,11 +69,13 @@ def test_each_panel_has_a_colour_bar_from_0_at_the_bottom_to_1_at_the_top():
 
 
 def test_exit_points_are_the_hand_computed_crossings_of_the_grid_edge():
-    lines = np.array([
-        [[16.0, 0.0], [48.0, 0.0]],  # straight ahead past x_max = 32: exits at (32, 0)
-        [[16.0, 16.0], [24.0, 48.0]],  # to the left past y_max = 32 at t = 0.5: (20, 32)
-        [[4.0, 4.0], [8.0, 8.0]],  # stays on the grid
-    ])
+    lines = np.array(
+        [
+            [[16.0, 0.0], [48.0, 0.0]],  # straight ahead past x_max = 32: exits at (32, 0)
+            [[16.0, 16.0], [24.0, 48.0]],  # to the left past y_max = 32 at t = 0.5: (20, 32)
+            [[4.0, 4.0], [8.0, 8.0]],  # stays on the grid
+        ]
+    )
     got = exit_points(lines, CFG)
     np.testing.assert_allclose(got, [[32.0, 0.0], [20.0, 32.0]])
 

@@ -1,4 +1,5 @@
 """Settings parse the environment and refuse bad values; startup names a missing graph (render: test_render.py)."""
+
 from __future__ import annotations
 
 import shutil
@@ -22,13 +23,16 @@ def test_environment_lists_and_numbers(monkeypatch):
     assert s.models == ["resworld"] and s.providers == ["CPUExecutionProvider"] and s.max_batch_size == 8
 
 
-@pytest.mark.parametrize("field,value,text", [
-    ("models", "wote,gpt", "PLANS_MODELS"),
-    ("providers", "cuda", "PLANS_PROVIDERS"),
-    ("optimization", "max", "PLANS_OPTIMIZATION"),
-    ("max_batch_size", "0", "max_batch_size"),
-    ("api_token", "short", "PLANS_API_TOKEN"),
-])
+@pytest.mark.parametrize(
+    "field,value,text",
+    [
+        ("models", "wote,gpt", "PLANS_MODELS"),
+        ("providers", "cuda", "PLANS_PROVIDERS"),
+        ("optimization", "max", "PLANS_OPTIMIZATION"),
+        ("max_batch_size", "0", "max_batch_size"),
+        ("api_token", "short", "PLANS_API_TOKEN"),
+    ],
+)
 def test_bad_settings_stop_with_a_message(monkeypatch, field, value, text):
     monkeypatch.setenv(f"PLANS_{field.upper()}", value)
     with pytest.raises(ValidationError, match=text):

@@ -1,4 +1,5 @@
 """System shared memory: tritonclient regions and v1 `shm` inputs give the wire's answers; each misuse is a 4xx."""
+
 from __future__ import annotations
 
 import os
@@ -67,7 +68,9 @@ def test_tritonclient_region_gives_the_binary_http_answer_in_and_out(shm_url, ti
     for n, a in inputs.items():
         binary.append(triton.InferInput(n, list(a.shape), V2_TYPES[a.dtype.name]))
         binary[-1].set_data_from_numpy(a, binary_data=True)
-    want = client.infer("wote", binary, outputs=[triton.InferRequestedOutput(n) for n in names], parameters={"cost_source": "residual"})
+    want = client.infer(
+        "wote", binary, outputs=[triton.InferRequestedOutput(n) for n in names], parameters={"cost_source": "residual"}
+    )
     in_size, out_size = sum(a.nbytes for a in inputs.values()), 1 << 16
     key_in, key_out = "/" + unique("in"), "/" + unique("out")
     h_in = triton_shm.create_shared_memory_region("in", key_in, in_size)
@@ -76,7 +79,10 @@ def test_tritonclient_region_gives_the_binary_http_answer_in_and_out(shm_url, ti
         triton_shm.set_shared_memory_region(h_in, list(inputs.values()))
         client.register_system_shared_memory("in", key_in, in_size)
         client.register_system_shared_memory("out", key_out, out_size)
-        assert {r["name"]: r["byte_size"] for r in client.get_system_shared_memory_status()} == {"in": in_size, "out": out_size}
+        assert {r["name"]: r["byte_size"] for r in client.get_system_shared_memory_status()} == {
+            "in": in_size,
+            "out": out_size,
+        }
         placed, offset = [], 0
         for n, a in inputs.items():
             placed.append(triton.InferInput(n, list(a.shape), V2_TYPES[a.dtype.name]))
@@ -158,8 +164,20 @@ def test_unregistering_a_region_in_use_is_409_and_the_request_finishes(app_clien
 
 
 def v2_body(name: str, arr: np.ndarray, region: str, offset: int, size: int) -> dict:
-    return {"inputs": [{"name": name, "datatype": V2_TYPES[arr.dtype.name], "shape": list(arr.shape),
-                        "parameters": {"shared_memory_region": region, "shared_memory_offset": offset, "shared_memory_byte_size": size}}]}
+    return {
+        "inputs": [
+            {
+                "name": name,
+                "datatype": V2_TYPES[arr.dtype.name],
+                "shape": list(arr.shape),
+                "parameters": {
+                    "shared_memory_region": region,
+                    "shared_memory_offset": offset,
+                    "shared_memory_byte_size": size,
+                },
+            }
+        ]
+    }
 
 
 def test_each_misuse_is_a_4xx_naming_the_field_and_the_server_keeps_serving(app_client, tiny, segment, tmp_path):
@@ -175,17 +193,51 @@ def test_each_misuse_is_a_4xx_naming_the_field_and_the_server_keeps_serving(app_
         assert register(app_client, small).status_code == 200
         refs = put(segment, inputs)
         cases = [
-            ("register a key with a path", REGISTER.format("x"), {"key": "/../etc/passwd", "byte_size": 8}, 400, "key:"),
+            (
+                "register a key with a path",
+                REGISTER.format("x"),
+                {"key": "/../etc/passwd", "byte_size": 8},
+                400,
+                "key:",
+            ),
             ("register a nested key", REGISTER.format("x"), {"key": "/a/b", "byte_size": 8}, 400, "key:"),
             ("register an absolute path", REGISTER.format("x"), {"key": str(outside), "byte_size": 8}, 400, "key:"),
-            ("register a symlink out of /dev/shm", REGISTER.format("x"), {"key": "/" + link.name, "byte_size": 8}, 403,
-             "key:"),
-            ("register a missing key", REGISTER.format("x"), {"key": "/" + unique("none"), "byte_size": 8}, 403,
-             "key:"),
+            (
+                "register a symlink out of /dev/shm",
+                REGISTER.format("x"),
+                {"key": "/" + link.name, "byte_size": 8},
+                403,
+                "key:",
+            ),
+            (
+                "register a missing key",
+                REGISTER.format("x"),
+                {"key": "/" + unique("none"), "byte_size": 8},
+                403,
+                "key:",
+            ),
             ("register outside the prefix", REGISTER.format("x"), {"key": "/other", "byte_size": 8}, 403, "key:"),
-            ("register past the object", REGISTER.format("x"), {"key": "/" + segment.name, "offset": 8, "byte_size": segment.size}, 400, "byte_size:"),
-            ("register a taken name", REGISTER.format(segment.name), {"key": "/" + segment.name, "byte_size": 8}, 400, "name:"),
-            ("register a negative offset", REGISTER.format("x"), {"key": "/" + segment.name, "offset": -1, "byte_size": 8}, 400, "offset:"),
+            (
+                "register past the object",
+                REGISTER.format("x"),
+                {"key": "/" + segment.name, "offset": 8, "byte_size": segment.size},
+                400,
+                "byte_size:",
+            ),
+            (
+                "register a taken name",
+                REGISTER.format(segment.name),
+                {"key": "/" + segment.name, "byte_size": 8},
+                400,
+                "name:",
+            ),
+            (
+                "register a negative offset",
+                REGISTER.format("x"),
+                {"key": "/" + segment.name, "offset": -1, "byte_size": 8},
+                400,
+                "offset:",
+            ),
         ]
         for what, path, body, status, field in cases:
             r = app_client.post(path, json=body)
@@ -201,23 +253,51 @@ def test_each_misuse_is_a_4xx_naming_the_field_and_the_server_keeps_serving(app_
             r = shm_post(app_client, "wote", body)
             assert (r.status_code, r.json()["error"].split(" ")[0]) == (400, field), (what, r.text)
         v2_cases = [
-            ("size mismatch", v2_body("bev", bev, segment.name, 0, bev.nbytes - 4), "inputs.bev.parameters.shared_memory_byte_size:"),
-            ("unregistered region", v2_body("bev", bev, "nobody", 0, bev.nbytes), "inputs.bev.parameters.shared_memory_region:"),
-            ("offset out of range", v2_body("bev", bev, segment.name, segment.size, bev.nbytes), "inputs.bev.parameters.shared_memory_region:"),
-            ("negative offset", v2_body("bev", bev, segment.name, -1, bev.nbytes), "inputs.bev.parameters.shared_memory_offset:"),
+            (
+                "size mismatch",
+                v2_body("bev", bev, segment.name, 0, bev.nbytes - 4),
+                "inputs.bev.parameters.shared_memory_byte_size:",
+            ),
+            (
+                "unregistered region",
+                v2_body("bev", bev, "nobody", 0, bev.nbytes),
+                "inputs.bev.parameters.shared_memory_region:",
+            ),
+            (
+                "offset out of range",
+                v2_body("bev", bev, segment.name, segment.size, bev.nbytes),
+                "inputs.bev.parameters.shared_memory_region:",
+            ),
+            (
+                "negative offset",
+                v2_body("bev", bev, segment.name, -1, bev.nbytes),
+                "inputs.bev.parameters.shared_memory_offset:",
+            ),
         ]
         for what, body, field in v2_cases:
             r = app_client.post("/v2/models/wote/infer", json=body)
             assert (r.status_code, r.json()["error"].split(" ")[0]) == (400, field), (what, r.text)
-        too_small = {"inputs": [{"name": n, "datatype": V2_TYPES[a.dtype.name], "shape": list(a.shape), "data": a.reshape(-1).tolist()} for n, a in inputs.items()],
-                     "outputs": [{"name": "cost_map", "parameters": {"shared_memory_region": small.name, "shared_memory_byte_size": 1024}}]}
+        too_small = {
+            "inputs": [
+                {"name": n, "datatype": V2_TYPES[a.dtype.name], "shape": list(a.shape), "data": a.reshape(-1).tolist()}
+                for n, a in inputs.items()
+            ],
+            "outputs": [
+                {
+                    "name": "cost_map",
+                    "parameters": {"shared_memory_region": small.name, "shared_memory_byte_size": 1024},
+                }
+            ],
+        }
         r = app_client.post("/v2/models/wote/infer", json=too_small)
-        assert r.status_code == 400 and r.json()["error"].startswith("outputs.cost_map.parameters.shared_memory_byte_size:"), r.text
+        assert r.status_code == 400 and r.json()["error"].startswith(
+            "outputs.cost_map.parameters.shared_memory_byte_size:"
+        ), r.text
         os.ftruncate(small._fd, 1024)  # the owner shrinks the object under a registered region: a 400, not a fault
         ego = {"shm": small.name, "offset": 2048, "dtype": "float32", "shape": [1, 3]}  # in the region, past the object
         r = shm_post(app_client, "wote", dict(refs, ego=ego))
         assert r.status_code == 400 and "truncated" in r.json()["error"], r.text
-        assert app_client.get(f"/v2/systemsharedmemory/region/nobody/status").status_code == 404
+        assert app_client.get("/v2/systemsharedmemory/region/nobody/status").status_code == 404
         got = outputs_of(shm_post(app_client, "wote", refs))  # still serving, from the same region
         np.testing.assert_array_equal(got["best_anchor"], outputs_of(post(app_client, "wote", inputs))["best_anchor"])
     finally:
@@ -236,8 +316,13 @@ def test_disabled_by_default_and_behind_the_token(tiny, client, segment):
         assert register(c, segment).status_code == 401
         assert c.get("/v2/systemsharedmemory/status").status_code == 401
         auth = {"Authorization": f"Bearer {TOKEN}"}
-        assert c.post(REGISTER.format("t"), json={"key": "/" + segment.name, "byte_size": 64}, headers=auth).status_code == 200
-        assert c.get("/v2/systemsharedmemory/status", headers=auth).json() == [{"name": "t", "key": "/" + segment.name, "offset": 0, "byte_size": 64}]
+        assert (
+            c.post(REGISTER.format("t"), json={"key": "/" + segment.name, "byte_size": 64}, headers=auth).status_code
+            == 200
+        )
+        assert c.get("/v2/systemsharedmemory/status", headers=auth).json() == [
+            {"name": "t", "key": "/" + segment.name, "offset": 0, "byte_size": 64}
+        ]
 
 
 def test_the_shm_token_guards_the_shared_memory_routes_only(tiny, segment):

@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak
+.PHONY: run test lint grpc-stubs test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak
 
 $(VENV): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -16,8 +16,16 @@ run: $(VENV)
 	@test -f models/wote/learned.onnx -a -f models/resworld/coupler.onnx || { echo "make run: no exported graphs in models/ (and no weights/<preset>.safetensors to export)"; exit 1; }
 	$(BIN)/plans-serve --host 127.0.0.1 --port 8000 --models wote,resworld --model-dir models
 
-test: $(VENV)
+test: $(VENV) lint
 	$(BIN)/pytest -q -m "not slow"
+
+lint: $(VENV)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+# service/grpc/descriptor.py from service/grpc/inference.proto (a test fails while it is stale)
+grpc-stubs: $(VENV)
+	$(BIN)/python -m service.grpc.regenerate
 
 test-all: $(VENV)
 	$(BIN)/pytest -q

@@ -31,7 +31,7 @@ def node_shapes(
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     sess = ort.InferenceSession(model.SerializeToString(), sess_options=opts, providers=["CPUExecutionProvider"])
     names = [o.name for o in sess.get_outputs()]
-    values = dict(zip(names, sess.run(names, feeds)))
+    values = dict(zip(names, sess.run(names, feeds), strict=True))
     shapes = {k: tuple(v.shape) for k, v in values.items()} | {k: tuple(v.shape) for k, v in feeds.items()} | inits
     return nodes, shapes
 
@@ -57,7 +57,8 @@ def node_flops(node: onnx.NodeProto, shapes: dict[str, tuple[int, ...]]) -> int:
         return 2 * math.prod(out) * shapes[node.input[0]][-1]
     # Einsum: every index letter of the operands runs once per multiply-add
     lhs = _attr(node, "equation", b"").decode().replace(" ", "").split("->")[0].split(",")
-    sizes = {c: d for term, name in zip(lhs, node.input) for c, d in zip(term, shapes[name])}
+    # one term per operand; a term's letters and its operand's dims differ in length only with an ellipsis
+    sizes = {c: d for term, name in zip(lhs, node.input, strict=True) for c, d in zip(term, shapes[name], strict=False)}
     return (2 if len(lhs) > 1 else 1) * math.prod(sizes.values())
 
 

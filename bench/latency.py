@@ -5,6 +5,7 @@ to end over each wire transport on loopback; each as a ratio to in-process ONNX 
 from __future__ import annotations
 
 import argparse
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,9 +30,9 @@ class Options:
     max_request_mb: float = 700.0  # larger requests are skipped (and say so): memory on a 24 GiB machine
     service_env: dict[str, str] = field(default_factory=dict)
     out: Path = Path("bench/results")
-    command: tuple[str, ...] | None = None
+    command: tuple[str, ...] | None = None  # what the result files say reproduces them (default: sys.argv)
     threads: int = 0  # intra-op threads of every ONNX Runtime session, in process and in the service (0: ORT's default)
-    name: str = "latency"  # result files: out/<name>.{json,md,png}  # what the result files say reproduces them (default: sys.argv)
+    name: str = "latency"  # result files: out/<name>.{json,md,png}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -101,10 +102,18 @@ def in_process(bm: graphs.BenchModel, opts: Options, flops: float) -> list[dict]
         inputs, feeds = graphs.torch_inputs(bm, batch), graphs.feeds(bm, batch)
         with torch.inference_mode():
             rows.append(
-                row(bm.cfg.name, batch, "torch eager", time_calls(lambda: module(**inputs), opts.budget), flops)
+                row(
+                    bm.cfg.name,
+                    batch,
+                    "torch eager",
+                    time_calls(functools.partial(module, **inputs), opts.budget),
+                    flops,
+                )
             )
         for name, engine in engines.items():
-            rows.append(row(bm.cfg.name, batch, name, time_calls(lambda: engine.run(feeds), opts.budget), flops))
+            rows.append(
+                row(bm.cfg.name, batch, name, time_calls(functools.partial(engine.run, feeds), opts.budget), flops)
+            )
     return rows
 
 
@@ -151,7 +160,8 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
                     )
                 timings: list[dict[str, float]] = []
 
-                def once() -> None:
+                # runs only inside time_calls below, in this same iteration; bound all the same
+                def once(call=call, feeds=feeds, timings=timings) -> None:
                     call(feeds)
                     timings.append(call.last_timing)
 
@@ -251,7 +261,7 @@ def plot(result: dict, path: Path) -> None:
 
     presets = list(result["floor"])
     fig, axes = plt.subplots(1, len(presets), figsize=(7 * len(presets), 4.5), squeeze=False)
-    for ax, preset in zip(axes[0], presets):
+    for ax, preset in zip(axes[0], presets, strict=True):
         rows = [r for r in result["rows"] if r["preset"] == preset and "median_ms" in r]
         paths = list(dict.fromkeys(r["path"] for r in rows))
         batches = sorted({r["batch"] for r in rows})

@@ -184,7 +184,7 @@ def markdown(result: dict) -> str:
         ("offered req/s", "offered_rps", ".1f"),
         ("req/s", "rps", ".1f"),
         ("samples/s", "samples_per_s", ".1f"),
-        ("x ORT B=%d" % ort["batch"], "ratio_to_ort", ".2f"),
+        (f"x ORT B={ort['batch']}", "ratio_to_ort", ".2f"),
         ("p50 ms", "p50_ms", ".2f"),
         ("p95 ms", "p95_ms", ".2f"),
         ("p99 ms", "p99_ms", ".2f"),
@@ -194,8 +194,9 @@ def markdown(result: dict) -> str:
         ("server CPU s", "server_cpu_s", ".2f"),
     ]
     head = (
-        f"{result['preset']}, {result['transport']} requests of B={result['request_batch']} ({result['request_bytes'] / 2**20:.2f} MiB), "
-        f"{result['duration_s']:g} s per run; in-process ONNX Runtime at B={ort['batch']}: {ort['samples_per_s']:.1f} samples/s "
+        f"{result['preset']}, {result['transport']} requests of B={result['request_batch']} "
+        f"({result['request_bytes'] / 2**20:.2f} MiB), {result['duration_s']:g} s per run; "
+        f"in-process ONNX Runtime at B={ort['batch']}: {ort['samples_per_s']:.1f} samples/s "
         f"(median {ort['median_ms']:.2f} ms). `late`: open-loop arrivals that found every connection busy."
     )
     return head + "\n\n" + report.table(result["rows"], cols)
@@ -219,7 +220,10 @@ def plot(result: dict, path: Path) -> None:
         axes[2].plot([r["offered_rps"] for r in opened], [r["p99_ms"] for r in opened], "o-", label=f"batching {mode}")
     axes[0].axhline(ort, color="k", ls="--", label=f"in-process ORT B={result['ort_in_process']['batch']}")
     for ax, title, ylabel in zip(
-        axes, ("closed loop: throughput", "closed loop: p99", "open loop: p99"), ("samples/s", "p99 ms", "p99 ms")
+        axes,
+        ("closed loop: throughput", "closed loop: p99", "open loop: p99"),
+        ("samples/s", "p99 ms", "p99 ms"),
+        strict=True,
     ):
         ax.set_title(f"{result['preset']} {title}")
         ax.set_ylabel(ylabel)

@@ -122,12 +122,17 @@ def run(opts: Options) -> dict:
         "self": own,
         "inclusive": incl,
     }
-    rows = lambda frames: [{"frame": f[:140], "samples": k, "share": 100 * k / total} for f, k in frames]  # noqa: E731
+
+    def rows(frames: list[tuple[str, int]]) -> list[dict]:
+        return [{"frame": f[:140], "samples": k, "share": 100 * k / total} for f, k in frames]
+
     cols = [("frame", "frame", ""), ("samples", "samples", "d"), ("%", "share", ".1f")]
     md = (
-        f"{opts.preset}, sequential B=1 {opts.transport} requests for {opts.seconds:g} s: {len(times)} requests, client median "
-        f"{result['client_median_ms']:.2f} ms, server (Server-Timing medians) {server_ms}. py-spy at {opts.rate_hz} Hz, "
-        f"all threads, on-CPU samples only (idle waits left out).\n\n### By self samples\n\n{report.table(rows(own), cols)}\n\n### By inclusive samples\n\n{report.table(rows(incl), cols)}"
+        f"{opts.preset}, sequential B=1 {opts.transport} requests for {opts.seconds:g} s: {len(times)} requests, "
+        f"client median {result['client_median_ms']:.2f} ms, server (Server-Timing medians) {server_ms}. "
+        f"py-spy at {opts.rate_hz} Hz, all threads, on-CPU samples only (idle waits left out).\n\n"
+        f"### By self samples\n\n{report.table(rows(own), cols)}\n\n"
+        f"### By inclusive samples\n\n{report.table(rows(incl), cols)}"
     )
     report.write(opts.out, opts.name, result, md)
     return result

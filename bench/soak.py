@@ -190,11 +190,14 @@ def summary(rows: list[dict], samples: list[tuple[float, int]], opts: Options) -
 def markdown(result: dict) -> str:
     verdict = "PASS" if result["passed"] else "FAIL"
     head = (
-        f"{verdict}: {result['connections']} concurrent clients, {result['preset']} {result['transport']} B={result['request_batch']} "
-        f"({result['request_bytes']} bytes), {result['duration_s']:g} s in {len(result['rows'])} slices: {result['total_requests']} requests, "
-        f"{result['rps']:.1f} req/s, {result['errors']} errors, p99 {result['p99_ms_median_slice']:.2f} ms (median slice; worst "
-        f"{result['p99_ms_worst_slice']:.2f} ms), server RSS {result['rss_mib_first']:.1f} -> {result['rss_mib_last']:.1f} MiB "
-        f"({100 * result['rss_growth']:+.2f} %, limit {100 * result['max_rss_growth']:.0f} %; max {result['rss_mib_max']:.1f} MiB; "
+        f"{verdict}: {result['connections']} concurrent clients, "
+        f"{result['preset']} {result['transport']} B={result['request_batch']} ({result['request_bytes']} bytes), "
+        f"{result['duration_s']:g} s in {len(result['rows'])} slices: {result['total_requests']} requests, "
+        f"{result['rps']:.1f} req/s, {result['errors']} errors, "
+        f"p99 {result['p99_ms_median_slice']:.2f} ms (median slice; worst {result['p99_ms_worst_slice']:.2f} ms), "
+        f"server RSS {result['rss_mib_first']:.1f} -> {result['rss_mib_last']:.1f} MiB "
+        f"({100 * result['rss_growth']:+.2f} %, limit {100 * result['max_rss_growth']:.0f} %; "
+        f"max {result['rss_mib_max']:.1f} MiB; "
         f"{result['rss_slope_mib_per_min_second_half']:+.3f} MiB/min over the second half)."
     )
     cols = [
@@ -222,9 +225,11 @@ def plot(result: dict, path: Path) -> None:
     mid = [r["start_s"] + result["slice_s"] / 2 for r in result["rows"]]
     axes[0].plot(mid, [r["rps"] for r in result["rows"]], "o-")
     axes[1].plot(mid, [r["p99_ms"] for r in result["rows"]], "o-")
-    t, rss = zip(*result["rss_samples"])
+    t, rss = zip(*result["rss_samples"], strict=True)
     axes[2].plot(t, np.array(rss) / 2**20)
-    for ax, title, ylabel in zip(axes, ("throughput", "p99 latency", "server RSS"), ("req/s", "ms", "MiB")):
+    for ax, title, ylabel in zip(
+        axes, ("throughput", "p99 latency", "server RSS"), ("req/s", "ms", "MiB"), strict=True
+    ):
         ax.set_title(f"soak, {result['connections']} clients: {title}")
         ax.set_xlabel("seconds")
         ax.set_ylabel(ylabel)

@@ -51,8 +51,9 @@ def latency_targets(lat: dict) -> list[dict]:
         ("wote", "msgpack"): 1.5,
         ("wote", "msgpack-fp16"): 1.35,
         ("wote", "shm"): 1.15,
+        ("wote", "v2"): 1.5,
         ("resworld", "shm"): 1.1,
-    }  # issues 6 and 9
+    }  # issues 6, 9 and 13
     for r in rows:
         t = r["path"].removeprefix("service ")
         listed = r["preset"] == PRESET or (r["preset"], t) in goals
@@ -83,11 +84,16 @@ def load_targets(load: dict) -> list[dict]:
             ort = load["ort_in_process"]
             out.append(
                 {
-                    "target": f"service at 16 connections, batching {mode}, / in-process ORT B={ort['batch']} throughput",
+                    "target": (
+                        f"service at 16 connections, batching {mode}, / in-process ORT B={ort['batch']} throughput"
+                    ),
                     "measured": r["ratio_to_ort"],
                     "goal": ">= 0.8" if mode == "on" else "-",
                     "met": r["ratio_to_ort"] >= 0.8 if mode == "on" else None,
-                    "detail": f"{r['samples_per_s']:.0f} vs {ort['samples_per_s']:.0f} samples/s, p99 {r['p99_ms']:.1f} ms",
+                    "detail": (
+                        f"{r['samples_per_s']:.0f} vs {ort['samples_per_s']:.0f} samples/s, p99 {r['p99_ms']:.1f} ms, "
+                        f"server CPU {1e3 * r['server_cpu_s'] / max(r['requests'], 1):.1f} ms/request (goal <= 3)"
+                    ),
                     "command": load["command"],
                 }
             )
@@ -96,7 +102,7 @@ def load_targets(load: dict) -> list[dict]:
 
 def peer_targets(peers: dict, connections: int = 16) -> list[dict]:
     """Ours over each peer's throughput at `connections`, with lower p99: same bytes, and our fastest protocol."""
-    goals, out = {"litserve": 3.0, "kserve": 10.0}, []
+    goals, out = {"litserve": 3.0, "kserve": 10.0, "triton": 2.0}, []
     for r in peers["rows"]:
         if r["server"] in goals and r["connections"] == connections:
             for kind, x, p99 in (
@@ -128,8 +134,10 @@ def write(out: Path, name: str = "README") -> str:
     lines = [
         "# Benchmark results",
         "",
-        f"Machine: {m.get('cores')} x {m.get('cpu')}, {m.get('memory_gib')} GiB, onnxruntime {m.get('onnxruntime')}, torch {m.get('torch')}.",
-        "How each figure is measured: [docs/bench.md](../../docs/bench.md). Each file below starts with its command, time and load average.",
+        f"Machine: {m.get('cores')} x {m.get('cpu')}, {m.get('memory_gib')} GiB, "
+        f"onnxruntime {m.get('onnxruntime')}, torch {m.get('torch')}.",
+        "How each figure is measured: [docs/bench.md](../../docs/bench.md). "
+        "Each file below starts with its command, time and load average.",
         "",
         "| target | measured | goal | met | detail | command |",
         "|---|---|---|---|---|---|",

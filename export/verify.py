@@ -77,7 +77,7 @@ def parity_inputs(cfg: PlanSConfig, graph: str, batch: int, anchors: int, case: 
 
 
 def _outputs(result) -> dict[str, torch.Tensor]:
-    return result._asdict() if hasattr(result, "_asdict") else dict(zip(STYLE_OUTPUTS, [result]))
+    return result._asdict() if hasattr(result, "_asdict") else dict(zip(STYLE_OUTPUTS, [result], strict=True))
 
 
 def decisive_agreement(fused: np.ndarray, best_ref: np.ndarray, best_got: np.ndarray, tol: float) -> tuple[int, int]:
@@ -101,7 +101,8 @@ def parity(model: PlanS, graph: str, path: Path, variant: str = "fp32") -> Parit
         inputs = parity_inputs(model.cfg, graph, batch, anchors, case)
         with torch.no_grad():
             ref = {k: v.numpy() for k, v in _outputs(module(**inputs)).items()}
-        got = dict(zip(names, session.run(names, {k: v.numpy() for k, v in inputs.items() if v is not None})))
+        feeds = {k: v.numpy() for k, v in inputs.items() if v is not None}
+        got = dict(zip(names, session.run(names, feeds), strict=True))
         for name in names:
             if name == "best_anchor":
                 compared, mismatched = decisive_agreement(ref["fused_scores"], ref[name], got[name], tol)

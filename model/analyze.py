@@ -167,7 +167,7 @@ def figure(res: dict, path: Path) -> None:
     for p in [k for k in res["n_chal"][0] if k not in ("n_chal", "n")]:
         pts = [(r["n_chal"], r[p]) for r in res["n_chal"] if r[p] is not None]
         if pts:
-            ax2.plot(*zip(*pts), "o-", label=p)
+            ax2.plot(*zip(*pts, strict=True), "o-", label=p)
     ax2.axhline(0.5, color="grey", lw=0.5)
     ax2.set_xlabel("n_chal (baseline sub-metrics < 0.95)")
     ax2.set_ylabel("win rate, ties excluded")

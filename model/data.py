@@ -48,11 +48,14 @@ def check_shard(arrays: dict[str, np.ndarray], cfg: PlanSConfig, name: str) -> i
     n = arrays["bev"].shape[0]
     for key, want in expected_shapes(cfg).items():
         got = arrays[key].shape
-        ok = len(got) == len(want) + 1 and got[0] == n and all(w is None or w == g for w, g in zip(want, got[1:]))
+        ok = (
+            len(got) == len(want) + 1
+            and got[0] == n
+            and all(w is None or w == g for w, g in zip(want, got[1:], strict=True))
+        )
         if not ok:
-            raise ValueError(
-                f"{name}: {key!r} has shape {got}, expected (N={n}, {', '.join('*' if w is None else str(w) for w in want)})"
-            )
+            dims = ", ".join("*" if w is None else str(w) for w in want)
+            raise ValueError(f"{name}: {key!r} has shape {got}, expected (N={n}, {dims})")
     if arrays["semantic"].dtype != np.uint8:
         raise ValueError(f"{name}: 'semantic' must be uint8 class ids, got {arrays['semantic'].dtype}")
     preset_for(cfg).check_plan_arrays(arrays, name)
@@ -80,7 +83,8 @@ def _to_tensors(arrays: dict[str, np.ndarray], rows: slice) -> dict[str, torch.T
 def iter_shards(
     directory: str | Path, cfg: PlanSConfig, batch_size: int, loop: bool = False
 ) -> Iterator[dict[str, torch.Tensor]]:
-    """Batches from every *.npz under `directory`, one shard in memory at a time, in name order; `loop` repeats forever."""
+    """Batches from every *.npz under `directory`, one shard in memory at a time, in name order; `loop` repeats
+    forever."""
     paths = sorted(Path(directory).glob("*.npz"))
     if not paths:
         raise FileNotFoundError(f"no .npz shards in {directory}")

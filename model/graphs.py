@@ -148,7 +148,9 @@ class ResidualScorer(AnchorScorer):
         return self.score(self.cost(bev, ego, style, semantic), anchors, scores, lam)
 
 
-SCORERS: dict[str, type[AnchorScorer]] = dict(zip(COST_SOURCES, (LearnedScorer, RuleScorer, ResidualScorer)))
+SCORERS: dict[str, type[AnchorScorer]] = dict(
+    zip(COST_SOURCES, (LearnedScorer, RuleScorer, ResidualScorer), strict=True)
+)
 
 
 def build_scorer(cfg: WoteConfig, source: str) -> AnchorScorer:

@@ -195,7 +195,10 @@ class AsyncClient(_Base):
 
 
 class SharedArrays:
-    """A shared-memory region this client created and registered: `place(**arrays)` -> tensor references for `predict`."""
+    """A shared-memory region this client created and registered.
+
+    `place(**arrays)` -> tensor references for `predict`.
+    """
 
     ALIGN = 64  # each array starts on a cache line
 
@@ -213,13 +216,17 @@ class SharedArrays:
         raise_for_error(self.client.post(f"{self.client.url}/v2/systemsharedmemory/{path}", json=body, headers=auth))
 
     def place(self, **arrays: np.ndarray) -> dict[str, dict[str, Any]]:
-        """Copy the arrays into the region back to back (from offset 0) -> {name: {"shm", "offset", "dtype", "shape"}}."""
+        """Copy the arrays into the region back to back (from offset 0).
+
+        -> {name: {"shm", "offset", "dtype", "shape"}}.
+        """
         refs, offset = {}, 0
         for key, value in arrays.items():
             arr = np.ascontiguousarray(value, dtype=np.asarray(value).dtype.newbyteorder("<"))
             if offset + arr.nbytes > self.memory.size:
                 raise ValueError(
-                    f"{key}: {arr.nbytes} bytes at offset {offset} do not fit the {self.memory.size}-byte region {self.name!r}"
+                    f"{key}: {arr.nbytes} bytes at offset {offset} do not fit "
+                    f"the {self.memory.size}-byte region {self.name!r}"
                 )
             np.frombuffer(self.memory.buf, arr.dtype, arr.size, offset).reshape(arr.shape)[...] = arr
             refs[key] = {"shm": self.name, "offset": offset, "dtype": arr.dtype.name, "shape": list(arr.shape)}

@@ -2,8 +2,8 @@
 
 A tensor's bytes come from one place, `tensor_buffer`: inline msgpack bin, base64 text, or a range of a
 registered shared-memory region (`{"dtype", "shape", "shm": REGION, "offset": N}`, copied out of it
-through its descriptor: service/shm.py). Sizes are checked from the declared header before any array is built. This module has no
-FastAPI in it; the client reuses it.
+through its descriptor: service/shm_region.py). Sizes are checked from the declared header before any array is
+built. This module has no FastAPI in it; the client reuses it.
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ import orjson
 from model.contract import INPUT_NAMES
 from model.contract import WIRE_DTYPES as WIRE_DTYPE_NAMES
 from service.errors import ApiError, bad_request, unprocessable
-from service.shm import Lease, count
+from service.shm import Lease
+from service.shm_region import count
 
 MSGPACK = "application/msgpack"
 JSON = "application/json"

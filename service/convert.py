@@ -46,7 +46,9 @@ def cast(arr: np.ndarray, dtype: np.dtype | str) -> np.ndarray:
 
 
 def all_finite(arr: np.ndarray, chunk: int = CHUNK) -> bool:
-    """No NaN or Inf in a float array: +Inf/+NaN are the signed bit patterns >= +Inf's, -Inf/-NaN the unsigned >= -Inf's.
+    """No NaN or Inf in a float array.
+
+    +Inf/+NaN are the signed bit patterns >= +Inf's, -Inf/-NaN the unsigned >= -Inf's.
     Both reductions run chunk by chunk, so that the second reads the chunk from cache, not memory."""
     signed, unsigned = np.dtype(f"<i{arr.dtype.itemsize}"), np.dtype(f"<u{arr.dtype.itemsize}")
     flat = np.ascontiguousarray(arr).reshape(-1)

@@ -35,6 +35,7 @@ OPT_LEVELS = dict(
             ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
             ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
         ),
+        strict=True,
     )
 )
 CONV_ALGO_SEARCH = ("EXHAUSTIVE", "HEURISTIC", "DEFAULT")
@@ -279,7 +280,8 @@ class Engine:
         dims = WARMUP_DIMS | sizes | {"batch": batch, "anchors": int(self.config.get("num_anchors", 8))}
         return {
             s.name: np.zeros(
-                [d if d is not None else dims.get(n, 1) for d, n in zip(s.shape, s.dim_names)], dtype=s.dtype
+                [d if d is not None else dims.get(n, 1) for d, n in zip(s.shape, s.dim_names, strict=True)],
+                dtype=s.dtype,
             )
             for s in self.inputs.values()
         }
@@ -287,19 +289,22 @@ class Engine:
     def run(self, feeds: dict[str, np.ndarray], outputs: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Run on numpy inputs named as the contract says; returns the requested outputs (default: all)."""
         names = list(outputs) if outputs is not None else list(self.outputs)
-        return dict(zip(names, self.session.run(names, feeds)))
+        return dict(zip(names, self.session.run(names, feeds), strict=True))
 
     def output_shapes(self, feeds: dict[str, np.ndarray]) -> dict[str, tuple[int, ...]]:
         """Concrete output shapes for these inputs, from the symbolic dims that inputs and outputs share."""
-        sizes = {n: d for k, v in feeds.items() for n, d in zip(self.inputs[k].dim_names, v.shape) if n}
+        # strict=False: the feeds are not checked here; a wrong rank is left to ONNX Runtime to report
+        sizes = {n: d for k, v in feeds.items() for n, d in zip(self.inputs[k].dim_names, v.shape, strict=False) if n}
         shapes = {}
         for spec in self.outputs.values():
-            unknown = [n for d, n in zip(spec.shape, spec.dim_names) if d is None and n not in sizes]
+            unknown = [n for d, n in zip(spec.shape, spec.dim_names, strict=True) if d is None and n not in sizes]
             if unknown:
                 raise ValueError(
                     f"output {spec.name!r}: dims {unknown} not fixed by any input; run_bound cannot pre-allocate it"
                 )
-            shapes[spec.name] = tuple(d if d is not None else sizes[n] for d, n in zip(spec.shape, spec.dim_names))
+            shapes[spec.name] = tuple(
+                d if d is not None else sizes[n] for d, n in zip(spec.shape, spec.dim_names, strict=True)
+            )
         return shapes
 
     def run_bound(self, feeds: dict[str, np.ndarray], outputs: Sequence[str] | None = None) -> dict[str, np.ndarray]:

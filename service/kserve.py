@@ -18,7 +18,8 @@ from model.contract import V2_HEADER
 from service import codec
 from service.engine import TensorSpec
 from service.errors import bad_request, unprocessable
-from service.shm import Lease, count
+from service.shm import Lease
+from service.shm_region import count
 
 V2_TO_NUMPY = {"FP32": "float32", "FP16": "float16", "UINT8": "uint8", "INT64": "int64"}
 NUMPY_TO_V2 = {v: k for k, v in V2_TO_NUMPY.items()}
@@ -96,7 +97,8 @@ def _input(
         where = ShmRange.parse(f"{field}.parameters", params)
         if where.byte_size != nbytes:
             raise bad_request(
-                f"{field}.parameters.shared_memory_byte_size: {where.byte_size} bytes, but shape {list(shape)} {datatype} needs {nbytes}"
+                f"{field}.parameters.shared_memory_byte_size: {where.byte_size} bytes, "
+                f"but shape {list(shape)} {datatype} needs {nbytes}"
             )
         view = (shm or Lease(None)).read(f"{field}.parameters.shared_memory_region", where.region, where.offset, nbytes)
         return name, codec.array_from_buffer(field, dtype, shape, nbytes, view), offset
@@ -118,7 +120,10 @@ def _input(
 
 
 def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lease | None = None) -> InferRequest:
-    """A V2 infer body (JSON header + binary tail) -> arrays and parameters, every size checked; shared-memory inputs via `shm`."""
+    """A V2 infer body (JSON header + binary tail) -> arrays and parameters, every size checked.
+
+    Shared-memory inputs are read via `shm`.
+    """
     header, tail = _header(body, header_length)
     inputs = header.get("inputs")
     if not isinstance(inputs, list) or not inputs:
@@ -180,7 +185,8 @@ def _place(name: str, arr: np.ndarray, where: ShmRange, shm: Lease | None) -> di
     field = f"outputs.{name}.parameters"
     if arr.nbytes > where.byte_size:
         raise bad_request(
-            f"{field}.shared_memory_byte_size: {where.byte_size} bytes, but the output {list(arr.shape)} {NUMPY_TO_V2[arr.dtype.name]} needs {arr.nbytes}"
+            f"{field}.shared_memory_byte_size: {where.byte_size} bytes, "
+            f"but the output {list(arr.shape)} {NUMPY_TO_V2[arr.dtype.name]} needs {arr.nbytes}"
         )
     (shm or Lease(None)).write(f"{field}.shared_memory_region", where.region, where.offset, arr)
     placed = {"shared_memory_region": where.region, "shared_memory_byte_size": arr.nbytes}
@@ -190,7 +196,10 @@ def _place(name: str, arr: np.ndarray, where: ShmRange, shm: Lease | None) -> di
 def build_infer_response(
     model: str, request: InferRequest, arrays: dict[str, np.ndarray], timing: dict[str, float], shm: Lease | None = None
 ) -> tuple[bytes, int | None]:
-    """The response body and its JSON header length (None when no output is binary); placed outputs written to their regions."""
+    """The response body and its JSON header length (None when no output is binary).
+
+    Outputs placed in shared memory are written to their regions.
+    """
     binary = request.outputs or {}
     header_outputs, tails = [], []
     for name, array in arrays.items():

@@ -126,7 +126,9 @@ class Metrics:
             for answer in answers:
                 if "cost_map" in answer:
                     for means in answer["cost_map"].mean(axis=(2, 3)):  # (B, 4) -> one row per sample
-                        for child, value in zip(cost, means):
+                        # strict=False: the graph's channel count is not checked at load, and a metric
+                        # must not fail the batch (it observes the channels both have)
+                        for child, value in zip(cost, means, strict=False):
                             child.observe(float(value))
 
         return observe

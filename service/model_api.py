@@ -242,7 +242,9 @@ class ModelAPI:
         field_ = f"inputs.{name}"
         if name == "anchors" and arr.ndim == 4 and arr.shape[-1] == 3:
             arr = arr[..., :2]  # (B, A, T, 3) -> (B, A, T, 2): heading is not sampled (a view; copied below)
-        if arr.ndim != len(spec.shape) or any(d is not None and d != n for d, n in zip(spec.shape, arr.shape)):
+        if arr.ndim != len(spec.shape) or any(
+            d is not None and d != n for d, n in zip(spec.shape, arr.shape, strict=True)
+        ):
             want = ["B" if i == 0 else ("*" if d is None else d) for i, d in enumerate(spec.shape)]
             raise unprocessable(f"{field_}: shape {list(arr.shape)}, {self.name} expects {want}".replace("'", ""))
         if arr.shape[0] == 0:

@@ -71,7 +71,8 @@ PEERS = {
     for p in (
         Peer("kserve", "v2", "/v2/health/ready"),
         Peer("litserve", "json", "/health"),
-        # Triton's Python backend stub links the system's libpython3.11: a venv of another 3.11 build fails at model load
+        # Triton's Python backend stub links the system's libpython3.11:
+        # a venv of another 3.11 build fails at model load
         Peer(
             "triton",
             "v2",

@@ -231,7 +231,7 @@ def plot(result: dict, path: Path) -> None:
         n = [r["connections"] for r in rows]
         axes[0].plot(n, [r["rps"] for r in rows], "o-", label=f"{key[0]} ({key[1]})")
         axes[1].plot(n, [r["p99_ms"] for r in rows], "o-", label=f"{key[0]} ({key[1]})")
-    for ax, title in zip(axes, ("throughput (req/s)", "p99 latency (ms)")):
+    for ax, title in zip(axes, ("throughput (req/s)", "p99 latency (ms)"), strict=True):
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
         ax.set_xlabel("concurrent connections")

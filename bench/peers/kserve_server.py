@@ -53,7 +53,7 @@ class OnnxModel(kserve.Model):
             feeds["lam"] = np.full(next(iter(feeds.values())).shape[0], lam, np.float32)
         arrays = self.session.run(self.output_names, feeds)
         outputs = []
-        for name, array in zip(self.output_names, arrays):
+        for name, array in zip(self.output_names, arrays, strict=True):
             out = InferOutput(name=name, shape=list(array.shape), datatype=from_np_dtype(array.dtype))
             out.set_data_from_numpy(array, binary_data=True)
             outputs.append(out)

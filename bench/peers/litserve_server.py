@@ -65,12 +65,12 @@ class OnnxAPI(ls.LitAPI):
 
     def predict(self, x: tuple[dict[str, np.ndarray], list[int]]) -> tuple[dict[str, np.ndarray], list[int]]:
         feeds, sizes = x
-        return dict(zip(self.output_names, self.session.run(self.output_names, feeds))), sizes
+        return dict(zip(self.output_names, self.session.run(self.output_names, feeds), strict=True)), sizes
 
     def unbatch(self, output: tuple[dict[str, np.ndarray], list[int]]) -> list[dict[str, np.ndarray]]:
         arrays, sizes = output
         bounds = np.cumsum([0, *sizes])
-        return [{n: a[lo:hi] for n, a in arrays.items()} for lo, hi in zip(bounds[:-1], bounds[1:])]
+        return [{n: a[lo:hi] for n, a in arrays.items()} for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
 
     def encode_response(self, output: dict[str, np.ndarray]) -> dict:
         return {"outputs": {n: encode_tensor(a) for n, a in output.items()}}

@@ -53,16 +53,19 @@ class OnnxFunction:
         batch = {n: np.concatenate([f[n] for f in each]) for n in each[0]}
         arrays = {
             n: a.reshape(len(a), -1) if a.ndim == 1 else a  # (B,) -> (B, 1): Triton's dims [1]
-            for n, a in zip(self.output_names, self.session.run(self.output_names, batch))
+            for n, a in zip(self.output_names, self.session.run(self.output_names, batch), strict=True)
         }
         bounds = np.cumsum([0, *sizes])
-        return [{n: a[lo:hi] for n, a in arrays.items()} for lo, hi in zip(bounds[:-1], bounds[1:])]
+        return [{n: a[lo:hi] for n, a in arrays.items()} for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 def tensors(args: list[ort.NodeArg], skip: tuple[str, ...] = ()) -> list[Tensor]:
     """Triton's tensor specs from the graph's: the batch axis left out (Triton adds it), other free axes -1,
     a per-sample scalar as dims [1]."""
-    shape = lambda a: tuple(d if isinstance(d, int) else -1 for d in a.shape[1:]) or (1,)  # noqa: E731
+
+    def shape(a: ort.NodeArg) -> tuple[int, ...]:
+        return tuple(d if isinstance(d, int) else -1 for d in a.shape[1:]) or (1,)
+
     return [Tensor(name=a.name, dtype=DTYPES[a.type], shape=shape(a)) for a in args if a.name not in skip]
 
 

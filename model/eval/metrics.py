@@ -46,7 +46,7 @@ def map_metrics(probs: list[np.ndarray], gts: list[np.ndarray]) -> dict[str, dic
 def horizon_metrics(samples: list[WorldSample], trajs: np.ndarray, dt: float) -> dict[str, np.ndarray]:
     """Per scene: L2 to the expert at each L2_TIMES and collision within each horizon, for trajectories (N, T, 2)."""
     expert = np.stack([s.expert for s in samples])
-    hit = np.stack([collisions(s.scene, t, dt) for s, t in zip(samples, trajs)])  # (N, T)
+    hit = np.stack([collisions(s.scene, t, dt) for s, t in zip(samples, trajs, strict=True)])  # (N, T)
     out = {}
     for sec in L2_TIMES:
         i = int(round(sec / dt)) - 1

@@ -73,7 +73,7 @@ def headline_lines(report: dict) -> list[str]:
     lam = {k: v["default_lambda"] for k, v in report.get("calibration", {}).items()}
     names = [f"{n} (lambda {lam[n]:g})" if n in lam else n for n in rows]
     lines = ["", "### Headline: default lambda, mean [95% bootstrap interval over scenes]", ""]
-    body = [[name, *(fmt(v[c]) if c in v else "-" for c in cols)] for name, v in zip(names, rows.values())]
+    body = [[name, *(fmt(v[c]) if c in v else "-" for c in cols)] for name, v in zip(names, rows.values(), strict=True)]
     lines += _table(["selection", *cols], body)
     if lam:
         cal = [[k, v["scale"], v["offset"], v["default_lambda"]] for k, v in report["calibration"].items()]

@@ -47,7 +47,7 @@ def candidate_tables(
     """NAVSIM's columns (and progress in metres) of every candidate anchor (B, A, T, 2) in each scene, and of the
     expert's own plan (progress normalised by the same best safe anchor)."""
     tables, experts = [], []
-    for s, a in zip(samples, anchors[..., :2].double().numpy()):
+    for s, a in zip(samples, anchors[..., :2].double().numpy(), strict=True):
         previous = previous_pose(s.history)
         table = candidate_metrics(s.scene, a, previous, dt)
         best = best_safe_progress(table)
@@ -61,7 +61,7 @@ def selection_metrics(
 ) -> dict[str, np.ndarray]:
     """Per scene of one selection (B,) of anchors (B, A, T, 2): its candidate's row of each scene's table, with
     `with_derived`'s entries."""
-    out = {k: np.array([t[k][i] for t, i in zip(tables, idx)]) for k in tables[0]}
+    out = {k: np.array([t[k][i] for t, i in zip(tables, idx, strict=True)]) for k in tables[0]}
     traj = anchors[torch.arange(len(idx)), torch.from_numpy(idx), :, :2].double().numpy()  # (B, T, 2)
     return with_derived(out, traj, samples)
 

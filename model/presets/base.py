@@ -74,7 +74,7 @@ class Preset(ABC):
     def plan_shapes(self) -> dict[str, Shape]:
         """Per-sample shapes of the `plan_keys` arrays."""
 
-    def check_plan_arrays(self, arrays: dict, name: str) -> None:
+    def check_plan_arrays(self, arrays: dict, name: str) -> None:  # noqa: B027 - optional hook, no-op by default
         """Raise ValueError on planning arrays that disagree with each other; the shapes are checked already."""
 
     @abstractmethod

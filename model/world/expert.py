@@ -91,7 +91,8 @@ def expert_trajectory(scene: Scene, horizon: int, dt: float) -> np.ndarray:
 
 
 def host_reference(rng: np.random.Generator, scene: Scene, expert: np.ndarray, dt: float) -> np.ndarray:
-    """The host's own plan (T, 2): in P_BLIND of scenes it ignores obstacles; always a little off in speed and lateral."""
+    """The host's own plan (T, 2): in P_BLIND of scenes it ignores obstacles; always a little off in speed and
+    lateral."""
     plan = (
         lane_follow(scene, expert.shape[0], dt, brake_for_blockers=False) if rng.random() < P_BLIND else expert.copy()
     )

@@ -44,7 +44,8 @@ def blur_metric(x: torch.Tensor, sigma_m: float, cell_x: float, cell_y: float) -
 
 
 class HostEncoder:
-    """bev = P @ ([blur_s(onehot(semantic), occupancy) for s in BLUR_M] + noise), with P a fixed seeded (C, F) matrix."""
+    """bev = P @ ([blur_s(onehot(semantic), occupancy) for s in BLUR_M] + noise), with P a fixed seeded (C, F)
+    matrix."""
 
     def __init__(self, cfg: PlanSConfig, seed: int = HOST_SEED) -> None:
         self.cfg = cfg

@@ -40,7 +40,8 @@ def _inside(scene: Scene, kinds: tuple[int, ...], x: np.ndarray, y: np.ndarray, 
 
 
 def semantic_raster(scene: Scene, cfg: PlanSConfig, h: int, w: int) -> np.ndarray:
-    """Class ids (h, w) uint8: 0 background, 1 road, 2 walkway, 3 route centreline, 4 static, 5 vehicle, 6 pedestrian, 7 ego."""
+    """Class ids (h, w) uint8: 0 background, 1 road, 2 walkway, 3 route centreline, 4 static, 5 vehicle,
+    6 pedestrian, 7 ego."""
     x, y = cell_points(cfg, h, w)
     d = lane_offset(scene, x, y)
     sem = np.zeros((h, w), dtype=np.uint8)

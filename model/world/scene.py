@@ -24,7 +24,8 @@ SPEED_RANGE = (2.0, 14.0)  # ego speed now, m/s
 
 @dataclass(frozen=True)
 class Scene:
-    """One scene: road geometry, boxes (N, 7) = (x, y, heading, half_len, half_wid, speed, kind), ego speed and style."""
+    """One scene: road geometry, boxes (N, 7) = (x, y, heading, half_len, half_wid, speed, kind), ego speed and
+    style."""
 
     curvature: float  # the ego lane's centreline is y = curvature * x^2 / 2
     lane_width: float
@@ -55,7 +56,8 @@ def on_road(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def box_distance(boxes: np.ndarray, x: np.ndarray, y: np.ndarray, t0: float = 0.0, t1: float = 0.0) -> np.ndarray:
-    """Distance (N, *P) from points (*P) to each box's footprint swept along its heading from time t0 to t1 (0 inside)."""
+    """Distance (N, *P) from points (*P) to each box's footprint swept along its heading from time t0 to t1
+    (0 inside)."""
     bx, by, h, hl, hw, v = (boxes[:, i].reshape(-1, *([1] * x.ndim)) for i in range(6))
     dx, dy = x[None] - bx, y[None] - by
     u = dx * np.cos(h) + dy * np.sin(h)  # along the heading

@@ -11,7 +11,7 @@ from service import codec, kserve
 def test_v1_bodies_round_trip_through_the_service_codec(tiny_wote):
     feeds = graphs.feeds(tiny_wote, 2)
     inputs, params = wire.split_feeds(feeds)
-    for body, fmt in ((wire.msgpack_body(feeds), codec.MSGPACK), (wire.json_body(feeds), codec.JSON)):
+    for body, _fmt in ((wire.msgpack_body(feeds), codec.MSGPACK), (wire.json_body(feeds), codec.JSON)):
         got_inputs, got_params = codec.request_parts(codec.load_body(body.data, codec.body_format(body.content_type)))
         arrays = codec.decode_inputs(got_inputs, 1 << 30)
         assert set(arrays) == set(inputs) and got_params == params == {"lambda": 1.0} and body.samples == 2

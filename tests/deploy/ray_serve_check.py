@@ -86,7 +86,7 @@ def check(model_dir: Path) -> None:
                 lambda f: Client(url).predict("wote", **{k: v for k, v in f.items() if k != "lam"}, lam=0.5), requests
             )
         )
-    for feeds, got in zip(requests, answers):
+    for feeds, got in zip(requests, answers, strict=True):
         want = engine.run(feeds)
         for name in ("anchor_cost", "fused_scores", "best_anchor"):
             np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6, err_msg=name)

@@ -128,7 +128,7 @@ def test_fp16_keeps_wire_dtypes_and_runs_grid_sample_in_fp32(exported, preset, g
 @pytest.mark.parametrize("preset", list(SMALL))
 def test_manifest_records_fused_ops_of_the_optimised_graphs(exported, preset):
     manifest = read_manifest(exported.preset_dir(preset))
-    for graph, entry in manifest["graphs"].items():
+    for entry in manifest["graphs"].values():
         opt = onnx.load(str(exported.preset_dir(preset) / entry["files"]["opt"]))
         contrib = {n.op_type for n in opt.graph.node if n.domain not in ("", "ai.onnx")}
         assert entry["fused_ops"] == sorted(contrib)  # the exported graphs hold no contrib ops of their own

@@ -60,9 +60,9 @@ def test_config_parses_into_triton_model_config_and_matches_the_graph(exported, 
     assert config.max_batch_size > 0
     assert all(v.type.tensor_type.shape.dim[0].dim_param == "batch" for v in [*proto.graph.input, *proto.graph.output])
     assert len(config.input) == len(proto.graph.input) and len(config.output) == len(proto.graph.output)
-    for entry, value in zip(config.input, proto.graph.input):
+    for entry, value in zip(config.input, proto.graph.input, strict=True):
         check_tensor(entry, value)
-    for entry, value in zip(config.output, proto.graph.output):
+    for entry, value in zip(config.output, proto.graph.output, strict=True):
         check_tensor(entry, value)
     assert (
         config.HasField("dynamic_batching")

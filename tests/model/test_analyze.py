@@ -6,7 +6,10 @@ import pytest
 
 from model.analyze import analyze, main, read_scores
 
-V1 = "token,valid,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,time_to_collision_within_bound,comfort,score\n"
+V1 = (
+    "token,valid,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,"
+    "time_to_collision_within_bound,comfort,score\n"
+)
 # token: NC, DAC, DDC, EP, TTC, Cmf -> baseline n_chal (sub-metrics of S below 0.95)
 BASE_ROWS = {
     "a": (1, 1, 1, 0.96, 1, 1),  # n_chal 0
@@ -76,11 +79,17 @@ def test_bands_win_rates_and_oracle_match_the_hand_computation(csvs):
 
 
 def test_v2_columns_are_accepted_and_history_comfort_counts_as_comfort(tmp_path):
-    header = "token,valid,log_name,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,traffic_light_compliance,ego_progress,time_to_collision_within_bound,lane_keeping,history_comfort,extended_comfort,score\n"
+    header = (
+        "token,valid,log_name,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,"
+        "traffic_light_compliance,ego_progress,time_to_collision_within_bound,lane_keeping,history_comfort,"
+        "extended_comfort,score\n"
+    )
     base = tmp_path / "base.csv"
     base.write_text(
         header
-        + "x,True,log1,1,1,1,1,1,1,1,0.5,1,0.9\ny,True,log1,1,1,1,1,1,1,1,1,1,1.0\naverage,True,,1,1,1,1,1,1,1,0.75,1,0.95\n"
+        + "x,True,log1,1,1,1,1,1,1,1,0.5,1,0.9\n"
+        + "y,True,log1,1,1,1,1,1,1,1,1,1,1.0\n"
+        + "average,True,,1,1,1,1,1,1,1,0.75,1,0.95\n"
     )
     other = tmp_path / "other.csv"
     other.write_text(header + "x,True,log1,1,1,1,1,1,1,1,1,1,1.0\ny,True,log1,1,1,1,1,1,1,1,1,1,0.8\n")

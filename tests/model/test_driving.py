@@ -48,7 +48,9 @@ def test_boxes_that_just_touch_overlap_and_boxes_just_apart_do_not():
 
 
 def _segments_cross(p, q, r, s) -> bool:
-    d = lambda a, b, c: np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+    def d(a, b, c):
+        return np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
     return d(p, q, r) != d(p, q, s) and d(r, s, p) != d(r, s, q)
 
 
@@ -73,7 +75,10 @@ def test_separating_axis_agrees_with_edge_crossing_and_containment_on_random_box
 
 def test_the_ego_footprint_collides_where_a_point_would_not():
     trajs, previous = straight(10.0, steps=4)  # poses at x = 5, 10, 15, 20
-    cone = lambda y, kind: [10.5, y, 0.0, 0.25, 0.25, 0.0, kind]
+
+    def cone(y, kind):
+        return [10.5, y, 0.0, 0.25, 0.25, 0.0, kind]
+
     # the cone's inner edge 0.85 m from the path: inside the ego's 0.95 m half width
     assert no_at_fault_collisions(scene([cone(1.1, STATIC)]), trajs, previous, DT)[0] == STATIC_COLLISION
     assert no_at_fault_collisions(scene([cone(1.1, VEHICLE)]), trajs, previous, DT)[0] == 0.0

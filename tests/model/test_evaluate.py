@@ -36,7 +36,7 @@ def test_a_selection_reads_its_anchors_row_of_the_driving_metrics():
     tables, _ = candidate_tables(samples, b["anchors"], cfg.dt)
     idx = np.array([0, 5, 17])
     m = selection_metrics(tables, idx, samples, b["anchors"])
-    for j, (s, i) in enumerate(zip(samples, idx)):
+    for j, (s, i) in enumerate(zip(samples, idx, strict=True)):
         traj = b["anchors"][j, i].double().numpy()
         direct = candidate_metrics(s.scene, traj[None], previous_pose(s.history), cfg.dt)
         assert m["no_at_fault_collisions"][j] == direct["no_at_fault_collisions"][0]

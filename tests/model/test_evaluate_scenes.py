@@ -73,7 +73,7 @@ def test_band_switch_picks_the_best_variant_per_baseline_band_by_hand():
         "learned": [0.95, 0.8, 0.9, 0.2, 0.6],
     }
     sub = {c: 1.0 for c in COLUMNS[:-1]}
-    tables = {n: {t: {**sub, "score": s} for t, s in zip("abcde", v)} for n, v in scores.items()}
+    tables = {n: {t: {**sub, "score": s} for t, s in zip("abcde", v, strict=True)} for n, v in scores.items()}
     res = analyze(tables)["band_switch"]
     # hard {c, d}: learned 0.55 > rule 0.35; medium {b, e}: rule 0.825 > learned 0.70; easy {a}: learned 0.95
     assert res["choice"] == {"hard (<0.7)": "learned", "medium (0.7-0.9)": "rule", "easy (>=0.9)": "learned"}

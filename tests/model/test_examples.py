@@ -102,7 +102,7 @@ def run_onnxruntime(tmp_path: Path, checkpoint: Path, arrays: dict[str, np.ndarr
     feeds["style"] = style_graph.run(["style"], {"history": arrays["history"]})[0]
     feeds["lam"] = np.full(1, lam, np.float32)
     names = [o.name for o in scorer.get_outputs()]
-    return dict(zip(names, scorer.run(names, feeds)))
+    return dict(zip(names, scorer.run(names, feeds), strict=True))
 
 
 def test_committed_example_gives_spread_scores_and_a_clear_best_anchor_in_onnxruntime(tmp_path, recorded):

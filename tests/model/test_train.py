@@ -1,4 +1,5 @@
-"""A short synthetic training run: the losses fall, the checkpoint reloads, a coarse training grid ships full-grid weights."""
+"""A short synthetic training run: the losses fall, the checkpoint reloads, a coarse training grid ships full-grid
+weights."""
 
 import json
 

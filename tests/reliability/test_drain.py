@@ -55,7 +55,7 @@ def test_sigterm_answers_every_begun_upload_refuses_new_connections_and_exits_0(
         kept.close()
     assert late.status_code == 503 and late.headers["retry-after"] == "1" and late.headers["connection"] == "close"
     assert "draining" in late.json()["error"]
-    for inputs, (status, _, body) in zip(requests, answers):
+    for inputs, (status, _, body) in zip(requests, answers, strict=True):
         assert status == 200, body
         got = codec.decode_outputs(msgpack.unpackb(body)["outputs"])
         np.testing.assert_allclose(got["fused_scores"], expected(tiny, inputs), atol=1e-4)

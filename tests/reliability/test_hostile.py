@@ -2,13 +2,12 @@
 
 Each row is answered with its 4xx (or 503/408) while a probe hits `/v2/health/live` every 10 ms against a
 real `plans-serve` on 127.0.0.1; the server's peak RSS comes from the kernel (`VmHWM` after resetting it
-through `/proc/PID/clear_refs`), not from sampling. The admission middleware is also driven directly over
-ASGI, where "nothing was read" can be checked exactly.
+through `/proc/PID/clear_refs`), not from sampling. The admission middleware driven directly over ASGI, where
+"nothing was read" can be checked exactly: test_hostile_asgi.py; V2 strictness: test_hostile_v2.py.
 """
 
 from __future__ import annotations
 
-import asyncio
 import json
 import socket
 import struct
@@ -22,14 +21,11 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from bench import server as bench_server
 from service import codec
-from service.admission import Admission, Budget
-from service.app import create_app
-from tests.helpers.tiny import TINY, make_inputs, make_settings
-from tests.helpers.wire import msgpack_body, v2, v2_good
+from tests.helpers.tiny import make_inputs
+from tests.helpers.wire import msgpack_body
 
 MIB = 1 << 20
 BODY_TIMEOUT_S = 2.0
@@ -304,200 +300,3 @@ def test_body_over_the_limit_names_the_setting_the_size_and_float16(srv):
     assert head.startswith(b"HTTP/1.1 413 "), head
     message = json.loads(body)["error"]
     assert all(t in message for t in ("PLANS_MAX_BODY_BYTES", "81933005", str(MAX_BODY), "float16")), message
-
-
-# -- admission, driven over ASGI ---------------------------------------------------------------------------
-class App:
-    """A stand-in app that reads the whole body (recording each chunk) unless told to wait on an event first."""
-
-    def __init__(self) -> None:
-        self.calls, self.chunks, self.gate = 0, [], asyncio.Event()
-
-    async def __call__(self, scope, receive, send) -> None:
-        self.calls += 1
-        if scope["path"] == "/hold":
-            await self.gate.wait()
-        more = True
-        while more:
-            message = await receive()
-            self.chunks.append(message.get("body", b""))
-            more = message.get("more_body", False)
-        await send({"type": "http.response.start", "status": 200, "headers": []})
-        await send({"type": "http.response.body", "body": b"ok"})
-
-
-def http_scope(path: str = PREDICT, length: int | None = None) -> dict:
-    headers = [] if length is None else [(b"content-length", str(length).encode())]
-    return {"type": "http", "path": path, "method": "POST", "headers": headers}
-
-
-class Client:
-    """One ASGI request: its body chunks (or a stall), what was sent back, and how many chunks were pulled."""
-
-    def __init__(self, chunks: list[bytes], stall: bool = False) -> None:
-        self.chunks, self.stall, self.pulled, self.sent = list(chunks), stall, 0, []
-
-    async def receive(self) -> dict:
-        if not self.chunks:
-            if self.stall:
-                await asyncio.Event().wait()  # never set: the client sends nothing more
-            return {"type": "http.disconnect"}
-        self.pulled += 1
-        chunk = self.chunks.pop(0)
-        return {"type": "http.request", "body": chunk, "more_body": bool(self.chunks) or self.stall}
-
-    async def send(self, message: dict) -> None:
-        self.sent.append(message)
-
-    @property
-    def status(self) -> int:
-        return self.sent[0]["status"]
-
-    def header(self, name: bytes) -> bytes | None:
-        return dict(self.sent[0]["headers"]).get(name)
-
-
-def admission(app, max_requests: int = 4, max_bytes: int = 1000, timeout_s: float = 5.0, full: tuple = ()) -> Admission:
-    return Admission(
-        app,
-        budget=Budget(max_requests, max_bytes),
-        body_timeout_s=timeout_s,
-        max_body_bytes=800,
-        queue_full=lambda model: model in full,
-    )
-
-
-def test_asgi_over_the_byte_budget_is_503_with_nothing_read():
-    async def main():
-        app = App()
-        mw = admission(app)
-        first = Client([b"x" * 600])
-        hold = asyncio.create_task(mw(http_scope("/hold", 600), first.receive, first.send))
-        await asyncio.sleep(0)
-        second = Client([b"y" * 500])
-        await mw(http_scope(length=500), second.receive, second.send)  # 600 + 500 > 1000
-        assert second.status == 503 and second.header(b"retry-after") == b"1"
-        assert second.header(b"connection") == b"close"
-        assert second.pulled == 0 and app.calls == 1  # refused from the headers: no chunk read, no app
-        app.gate.set()
-        await hold
-        third = Client([b"z" * 500])
-        await mw(http_scope(length=500), third.receive, third.send)  # the first one's bytes were given back
-        assert third.status == 200 and mw.budget.bytes == 0 and mw.budget.requests == 0
-
-    asyncio.run(main())
-
-
-def test_asgi_chunked_body_is_counted_as_it_arrives():
-    async def main():
-        mw = admission(App())
-        client = Client([b"a" * 400, b"b" * 400, b"c" * 400])  # no Content-Length: 1200 > 1000 on the third chunk
-        await mw(http_scope(), client.receive, client.send)
-        assert client.status == 503 and client.pulled == 3 and b"PLANS_MAX_INFLIGHT_BYTES" in client.sent[1]["body"]
-        assert mw.budget.bytes == 0
-
-    asyncio.run(main())
-
-
-def test_asgi_request_limit_and_full_queue_are_503_and_probes_always_pass():
-    async def main():
-        app = App()
-        mw = admission(app, max_requests=1, full=("resworld",))
-        held = Client([b"x"])
-        hold = asyncio.create_task(mw(http_scope("/hold", 1), held.receive, held.send))
-        await asyncio.sleep(0)
-        over, probe = Client([b""]), Client([b""])
-        await mw(http_scope(length=0), over.receive, over.send)
-        await mw(http_scope("/v2/health/ready", 0), probe.receive, probe.send)
-        assert over.status == 503 and b"PLANS_MAX_CONNECTIONS" in over.sent[1]["body"] and probe.status == 200
-        app.gate.set()
-        await hold
-        queued = Client([b"x"])
-        await mw(http_scope("/v2/models/resworld/infer", 1), queued.receive, queued.send)
-        assert queued.status == 503 and b"PLANS_QUEUE_LIMIT" in queued.sent[1]["body"] and queued.pulled == 0
-
-    asyncio.run(main())
-
-
-def test_asgi_stalled_chunk_is_408_with_connection_close():
-    async def main():
-        mw = admission(App(), timeout_s=0.05)
-        client = Client([b"x" * 10], stall=True)
-        start = time.perf_counter()
-        await mw(http_scope(length=100), client.receive, client.send)
-        waited = time.perf_counter() - start
-        assert client.status == 408 and client.header(b"connection") == b"close" and 0.05 <= waited < 1.0
-        assert mw.budget.bytes == 0 and mw.budget.requests == 0
-
-    asyncio.run(main())
-
-
-# -- V2 JSON as strict as v1; V2 parameters ----------------------------------------------------------------
-V2_STRICT = [  # id, input name, its first value replaced by, status, text
-    ("uint8-fraction", "semantic", 1.7, 422, "inputs.semantic.data"),
-    ("uint8-out-of-range", "semantic", 300, 422, "inputs.semantic.data"),
-    ("uint8-negative", "semantic", -1, 422, "inputs.semantic.data"),
-    ("uint8-bool", "semantic", True, 422, "inputs.semantic.data"),
-    ("fp32-number-as-string", "ego", "1e3", 422, "inputs.ego.data"),
-    ("fp32-bool", "ego", True, 422, "inputs.ego.data"),
-    ("fp32-null", "ego", None, 422, "inputs.ego.data"),
-]
-
-
-def strict_case(name: str, first: object) -> list[dict]:
-    """The good V2 request with the first value of input `name` replaced by `first`."""
-    specs = v2_good()
-    for spec in specs:
-        if spec["name"] == name:
-            spec["data"] = [first] + spec["data"][1:]
-    return specs
-
-
-@pytest.mark.parametrize("name,first,status,text", [c[1:] for c in V2_STRICT], ids=[c[0] for c in V2_STRICT])
-def test_v2_json_data_is_checked_as_strictly_as_v1(client, name, first, status, text):
-    body, headers = v2(strict_case(name, first), parameters={"cost_source": "rule"})
-    r = client.post("/v2/models/wote/infer", content=body, headers=headers)
-    assert r.status_code == status and text in r.json()["error"], r.text[:300]
-
-
-def test_v1_nested_list_with_a_bool_is_refused_like_v2(client):
-    inputs = {n: a.tolist() for n, a in make_inputs(TINY["wote"], batch=1).items()}
-    inputs["ego"][0][0] = True  # numpy alone would make it 1.0
-    r = client.post(PREDICT, json={"inputs": inputs})
-    assert r.status_code == 422 and "inputs.ego" in r.json()["error"], r.text[:300]
-
-
-V2_PARAMETERS = [  # id, request parameters, status, text
-    ("unknown", {"lamda": 1.0}, 400, "parameters.lamda"),
-    ("triton-prefixed-unknown", {"triton_anything": 1}, 400, "parameters.triton_anything"),
-    ("sequence", {"sequence_id": 7, "sequence_start": True, "sequence_end": False}, 400, "parameters.sequence_id"),
-    ("timeout-negative", {"timeout": -1}, 400, "parameters.timeout"),
-    ("timeout-not-an-integer", {"timeout": "soon"}, 400, "parameters.timeout"),
-    ("priority-not-an-integer", {"priority": 1.5}, 400, "parameters.priority"),
-]
-
-
-@pytest.mark.parametrize("parameters,status,text", [c[1:] for c in V2_PARAMETERS], ids=[c[0] for c in V2_PARAMETERS])
-def test_v2_request_parameters_beyond_ours_and_tritons_are_refused(client, parameters, status, text):
-    body, headers = v2(v2_good(), parameters=parameters)
-    r = client.post("/v2/models/wote/infer", content=body, headers=headers)
-    assert r.status_code == status and text in r.json()["error"], r.text[:300]
-
-
-def test_v2_standard_parameters_that_tritonclient_sends_are_accepted(client):
-    body, headers = v2(v2_good(), parameters={"priority": 3, "timeout": 5_000_000, "binary_data_output": False})
-    r = client.post("/v2/models/wote/infer", content=body, headers=headers)
-    assert r.status_code == 200, r.text[:300]
-
-
-def test_v2_timeout_is_the_requests_own_deadline(tiny):
-    """With a 300 ms batching window, timeout=50 ms (in microseconds, as Triton's) is a 504; no timeout waits."""
-    with TestClient(create_app(make_settings(tiny, models=["wote"], max_queue_delay_ms=300.0))) as c:
-        body, headers = v2(v2_good(), parameters={"timeout": 50_000})
-        start = time.perf_counter()
-        r = c.post("/v2/models/wote/infer", content=body, headers=headers)
-        waited = time.perf_counter() - start
-        assert r.status_code == 504 and "timeout" in r.json()["error"], r.text[:300]
-        assert waited < 0.3  # answered at its own deadline, not the window's end or request_timeout_s
-        body, headers = v2(v2_good())
-        assert c.post("/v2/models/wote/infer", content=body, headers=headers).status_code == 200

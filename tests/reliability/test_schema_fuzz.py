@@ -52,6 +52,22 @@ def strategies(schema, operation) -> st.SearchStrategy:
     )
 
 
+def fuzz_operation(url: str, session: requests.Session, schema, operation, n: int, sent: collections.Counter) -> None:
+    """Send `n` generated cases of one operation; count them in `sent` under its route."""
+
+    @settings(max_examples=n, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+    @given(strategies(schema, operation))
+    def check(case) -> None:
+        response = case.call(base_url=url, session=session, timeout=30)
+        sent[operation.label] += 1
+        assert response.status_code < 500, f"{response.status_code} {response.text[:300]}\n{case.as_curl_command()}"
+        if response.status_code >= 400:
+            error = response.json()["error"]
+            assert isinstance(error, str) and ":" in error, error  # "field: what was wrong"
+
+    check()
+
+
 def fuzz_routes(url: str, schema, examples: int) -> collections.Counter:
     """Run `examples` cases per strategy of every operation; the count of cases sent per route."""
     sent: collections.Counter = collections.Counter()
@@ -59,18 +75,7 @@ def fuzz_routes(url: str, schema, examples: int) -> collections.Counter:
     for result in schema.get_all_operations():
         operation = result.ok()
         n = examples * (len(MODES) * (len(MODELS) if "{model}" in operation.path else 1))
-
-        @settings(max_examples=n, deadline=None, database=None, suppress_health_check=list(HealthCheck))
-        @given(strategies(schema, operation))
-        def check(case) -> None:
-            response = case.call(base_url=url, session=session, timeout=30)
-            sent[operation.label] += 1
-            assert response.status_code < 500, f"{response.status_code} {response.text[:300]}\n{case.as_curl_command()}"
-            if response.status_code >= 400:
-                error = response.json()["error"]
-                assert isinstance(error, str) and ":" in error, error  # "field: what was wrong"
-
-        check()
+        fuzz_operation(url, session, schema, operation, n, sent)
     return sent
 
 

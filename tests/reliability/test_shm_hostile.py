@@ -17,7 +17,8 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.errors import ApiError
-from service.shm import SHM_DIR, Lease, Registry
+from service.shm import Lease, Registry
+from service.shm_region import SHM_DIR
 from tests.helpers.engine import held_engine
 from tests.helpers.reference import torch_reference
 from tests.helpers.shm import REGISTER, V2_TYPES, unique

@@ -1,4 +1,7 @@
-"""The soak bench in miniature (seconds, tiny graphs): its numbers add up, zero errors, and the stats window stays bounded."""
+"""The soak bench in miniature (seconds, tiny graphs).
+
+Its numbers add up, zero errors, and the stats window stays bounded.
+"""
 
 from __future__ import annotations
 

@@ -40,7 +40,7 @@ def test_concurrent_distinct_requests_each_get_their_own_answer(server, tiny):
 
     answers = asyncio.run(send_all())
     engines = {g: Engine(tiny.model_dir / "wote" / f"{g}.onnx", warmup=False) for g in ("style", "learned", "rule")}
-    for (inputs, source, lam), got in zip(requests, answers):
+    for (inputs, source, lam), got in zip(requests, answers, strict=True):
         want = direct(engines, inputs, source, lam)
         for name in ("fused_scores", "anchor_cost", "best_anchor"):
             np.testing.assert_allclose(got[name], want[name], atol=1e-5, err_msg=name)

@@ -27,7 +27,10 @@ CONFIG = {"preset": "wote", "num_anchors": 5}
 
 
 def tiny_scorer(path: Path) -> Path:
-    """cost_map = sigmoid(bev); fused_scores = scores + lam * sum_t,xy anchors; best_anchor = argmax: dynamic batch and anchors."""
+    """cost_map = sigmoid(bev); fused_scores = scores + lam * sum_t,xy anchors; best_anchor = argmax.
+
+    Dynamic batch and anchors.
+    """
     f = TensorProto.FLOAT
     inputs = [
         helper.make_tensor_value_info("bev", f, ["batch", 2, 3, 3]),

@@ -13,9 +13,10 @@ import tritonclient.http as triton
 import tritonclient.utils.shared_memory as triton_shm
 from fastapi.testclient import TestClient
 
-from service import codec, shm
+from service import codec
 from service.app import create_app
 from service.client import Client, PredictError
+from service.shm_region import SHM_DIR
 from tests.helpers.engine import held_engine
 from tests.helpers.net import serve
 from tests.helpers.reference import torch_reference
@@ -185,7 +186,7 @@ def test_each_misuse_is_a_4xx_naming_the_field_and_the_server_keeps_serving(app_
     bev = inputs["bev"]
     outside = tmp_path / "secret"
     outside.write_bytes(b"x" * 4096)
-    link = shm.SHM_DIR / unique("link")
+    link = SHM_DIR / unique("link")
     link.symlink_to(outside)
     small = shared_memory.SharedMemory(unique("small"), create=True, size=4096)
     try:

@@ -73,6 +73,13 @@ def latency_targets(lat: dict) -> list[dict]:
     return out
 
 
+def cpu_per_request(row: dict) -> str:
+    """The server's CPU per request of a load row, against issue 13's goal (rows of older results lack it)."""
+    if "server_cpu_s" not in row or not row.get("requests"):
+        return ""
+    return f", server CPU {1e3 * row['server_cpu_s'] / row['requests']:.1f} ms/request (goal <= 3)"
+
+
 def load_targets(load: dict) -> list[dict]:
     """Saturated service (16 connections, batching on) over in-process ORT throughput at B=16; and batching off."""
     out = []
@@ -91,8 +98,8 @@ def load_targets(load: dict) -> list[dict]:
                     "goal": ">= 0.8" if mode == "on" else "-",
                     "met": r["ratio_to_ort"] >= 0.8 if mode == "on" else None,
                     "detail": (
-                        f"{r['samples_per_s']:.0f} vs {ort['samples_per_s']:.0f} samples/s, p99 {r['p99_ms']:.1f} ms, "
-                        f"server CPU {1e3 * r['server_cpu_s'] / max(r['requests'], 1):.1f} ms/request (goal <= 3)"
+                        f"{r['samples_per_s']:.0f} vs {ort['samples_per_s']:.0f} samples/s, p99 {r['p99_ms']:.1f} ms"
+                        + cpu_per_request(r)
                     ),
                     "command": load["command"],
                 }

@@ -134,6 +134,8 @@ def run_config(args: argparse.Namespace) -> TrainConfig:
         f: getattr(args, f) if getattr(args, f) is not None else getattr(defaults, f)
         for f in ("steps", "batch_size", "lr", "train_grid")
     }
+    if args.data != "synthetic" and args.train_grid is None:  # shards carry the host's grid: train on it
+        chosen["train_grid"] = None
     return TrainConfig(
         **chosen | {"train_grid": tuple(chosen["train_grid"]) if chosen["train_grid"] else None},
         out=args.out,

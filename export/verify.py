@@ -7,6 +7,7 @@ apart than twice the tolerated absolute error (each score may move by that much)
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -89,6 +90,18 @@ def decisive_agreement(fused: np.ndarray, best_ref: np.ndarray, best_got: np.nda
     return int(decisive.sum()), int(np.sum(decisive & (best_ref != best_got)))
 
 
+def float64_excess(module: torch.nn.Module, inputs: dict, name: str, got: np.ndarray, tol: float) -> float:
+    """ONNX Runtime's error on output `name` against a float64 torch run, scaled so that float32 torch's own error
+    on the same inputs (times 2) maps to `tol`: a graph that amplifies rounding (resworld's refinement samples the
+    map at offsets it computed) is held to what float32 can do, and no looser than `tol` elsewhere."""
+    wide = copy.deepcopy(module).double()
+    with torch.no_grad():
+        ref64 = _outputs(wide(**{k: v.double() if v.is_floating_point() else v for k, v in inputs.items()}))[name]
+        ref32 = _outputs(module(**inputs))[name]
+    own = relative_error(ref64.numpy(), ref32.numpy())
+    return relative_error(ref64.numpy(), got) * tol / max(tol, 2.0 * own)
+
+
 def parity(model: PlanS, graph: str, path: Path, variant: str = "fp32") -> Parity:
     """Compare ONNX Runtime (CPU) on `path` with torch over batches x anchor counts; raises ParityError."""
     tol = PARITY_TOLERANCE[variant]
@@ -109,7 +122,10 @@ def parity(model: PlanS, graph: str, path: Path, variant: str = "fp32") -> Parit
                 report.anchors_compared += compared
                 report.anchors_mismatched += mismatched
             else:
-                report.errors[name] = max(report.errors.get(name, 0.0), relative_error(ref[name], got[name]))
+                err = relative_error(ref[name], got[name])
+                if err > tol:  # measure against float64 torch, within float32's own error on these inputs
+                    err = float64_excess(module, inputs, name, got[name], tol)
+                report.errors[name] = max(report.errors.get(name, 0.0), err)
     if report.worst() > tol or report.anchors_mismatched:
         raise ParityError(f"{path} ({variant}): parity beyond {tol:g}: {report.as_dict()}")
     return report

@@ -15,38 +15,19 @@ import tracemalloc
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from service import codec, kserve
 from service.errors import ApiError
 from service.model_api import PARAMETERS, ModelAPI
-from tests.helpers.tiny import TINY, make_inputs, make_settings
+from tests.helpers.fuzz import FAST, FULL, fuzz
+from tests.helpers.tiny import TINY, make_inputs
 
 LIMIT = 1 << 20  # max_bytes of the decoders here: 1 MiB
 U64 = (-(2**63), 2**64 - 1)  # what msgpack can carry
-FAST, FULL = 60, 500  # examples per property in `make test` / in the full run
 FIELD = re.compile(r"^(body|inputs|parameters|outputs|Inference-Header-Content-Length)\b")
 SIZES = [pytest.param(FAST, id="fast"), pytest.param(FULL, id="full", marks=pytest.mark.slow)]
-
-
-def fuzz(n: int) -> settings:
-    return settings(
-        max_examples=n,
-        deadline=None,
-        database=None,
-        derandomize=n == FAST,  # `make test`: the same cases every run
-        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-    )
-
-
-@pytest.fixture(scope="module")
-def apis(tiny) -> dict[str, ModelAPI]:
-    out = {}
-    for name in ("wote", "resworld"):
-        out[name] = ModelAPI(name, make_settings(tiny, max_batch_size=8))
-        out[name].setup()
-    return out
 
 
 def outcome(call) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import tritonclient.grpc.service_pb2 as triton_pb2
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from service import kserve
@@ -17,10 +17,10 @@ from service.errors import ApiError
 from service.grpc import codec, wire
 from service.model_api import ModelAPI
 from service.shm import Lease
-from tests.helpers.tiny import TINY, make_inputs, make_settings
+from tests.helpers.fuzz import FAST, FULL, fuzz
+from tests.helpers.tiny import TINY, make_inputs
 
 LIMIT = 1 << 20
-FAST, FULL = 60, 500
 PARAMETER_VALUES = {  # InferParameter's choices and what each may hold
     "double_param": st.floats(),
     "int64_param": st.integers(-(2**63), 2**63 - 1),
@@ -31,25 +31,6 @@ OTHER_TYPES = st.sampled_from(["FP16", "INT64", "FP64", "BYTES", ""])
 PARAMETER_NAMES = st.sampled_from(["lambda", "cost_source", "outputs", "output_dtype", "x", "triton_y"])
 OUTPUT_NAMES = st.sampled_from(["cost_map", "fused_scores", "prior_queries", "x"])
 SIZES = [pytest.param(FAST, id="fast"), pytest.param(FULL, id="full", marks=pytest.mark.slow)]
-
-
-def fuzz(n: int) -> settings:
-    return settings(
-        max_examples=n,
-        deadline=None,
-        database=None,
-        derandomize=n == FAST,
-        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-    )
-
-
-@pytest.fixture(scope="module")
-def apis(tiny) -> dict[str, ModelAPI]:
-    out = {}
-    for name in ("wote", "resworld"):
-        out[name] = ModelAPI(name, make_settings(tiny, max_batch_size=8))
-        out[name].setup()
-    return out
 
 
 def protobuf_parse(message: bytes):

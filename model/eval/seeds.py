@@ -24,7 +24,7 @@ def t_interval(values: list[float]) -> dict[str, float]:
     return {"value": float(x.mean()), "lo": float(x.mean() - half), "hi": float(x.mean() + half), "runs": len(x)}
 
 
-def seed_summary(reports: dict[str, dict], shipped: str) -> dict:
+def seed_summary(reports: dict[str, dict], shipped: str, metrics: tuple[str, ...] = SEED_METRICS) -> dict:
     """Per run its headline figures (selection -> metric -> value [interval over scenes]); over runs the mean
     with its t interval. `shipped` names the run whose weights are the shipped ones."""
     selections = list(next(iter(reports.values()))["headline"])
@@ -32,12 +32,12 @@ def seed_summary(reports: dict[str, dict], shipped: str) -> dict:
         name: {
             "checkpoint": r.get("checkpoint", {}),
             "calibration": r.get("calibration", {}),
-            "headline": {s: {m: r["headline"][s][m] for m in SEED_METRICS} for s in selections},
+            "headline": {s: {m: r["headline"][s][m] for m in metrics} for s in selections},
         }
         for name, r in reports.items()
     }
     over = {
-        s: {m: t_interval([r["headline"][s][m]["value"] for r in reports.values()]) for m in SEED_METRICS}
+        s: {m: t_interval([r["headline"][s][m]["value"] for r in reports.values()]) for m in metrics}
         for s in selections
     }
     return {"shipped": shipped, "runs": runs, "over_seeds": over}
@@ -48,10 +48,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report", type=Path, required=True, help="report.json to add `seeds` to (its run first)")
     parser.add_argument("--name", required=True, help="the seed name of --report's own run, e.g. 'seed 0'")
     parser.add_argument("--seed", action="append", default=[], metavar="NAME=REPORT", help="another seed's report")
+    parser.add_argument(
+        "--metric",
+        action="append",
+        metavar="NAME",
+        help=f"a headline metric to list (default: {', '.join(SEED_METRICS)})",
+    )
     args = parser.parse_args(argv)
     report = json.loads(args.report.read_text())
     others = {name: json.loads(Path(path).read_text()) for name, path in (s.split("=", 1) for s in args.seed)}
-    report["seeds"] = seed_summary({args.name: report, **others}, args.name)
+    report["seeds"] = seed_summary({args.name: report, **others}, args.name, tuple(args.metric or SEED_METRICS))
     args.report.write_text(json.dumps(report, indent=2) + "\n")
     args.report.with_suffix(".md").write_text(markdown(report))
     print(f"wrote {args.report} and {args.report.with_suffix('.md')}")

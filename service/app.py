@@ -8,14 +8,14 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException
 
 from service import openapi
 from service.admission import Admission, Budget
 from service.deps import error_response
 from service.drain import Drain, DrainGate
-from service.errors import ApiError
+from service.errors import CLIENT_GONE, ApiError, Disconnected
 from service.fastpath import FastPath
 from service.grpc import server as grpc_serving
 from service.routes import ops, render, shm, v1, v2
@@ -72,6 +72,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(HTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(Disconnected, _client_gone)
     return app
 
 
@@ -89,6 +90,12 @@ class _AfterRefusal(logging.Filter):
 
 async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
     return error_response(exc)
+
+
+async def _client_gone(request: Request, exc: Disconnected) -> Response:
+    """A FastAPI route's client went away (the inference routes count theirs in Runtime.track): one line."""
+    log.info("%s: %s", request.url.path, exc)
+    return Response(status_code=CLIENT_GONE)  # nobody is left to read it
 
 
 async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:

@@ -26,6 +26,7 @@ from service.admission import PROBE_ROOM, header_deadline
 from service.app import LOG_FORMAT, create_app
 from service.drain import Drain, busy_connections, counting_protocol
 from service.engine import select_providers, usable_providers
+from service.memory import fix_mmap_threshold
 from service.model_api import ModelAPI
 from service.settings import Settings
 
@@ -80,6 +81,7 @@ class DrainingServer(uvicorn.Server):
 
 def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: bool) -> None:
     """One server process: alone, or one worker of `--workers` (its own SO_REUSEPORT socket on the port)."""
+    fix_mmap_threshold(settings.malloc_mmap_threshold)  # before any request buffer exists (service/memory.py)
     app = create_app(settings)
     protocol = counting_protocol(header_deadline(AutoHTTPProtocol, settings.body_timeout_s))
     config = uvicorn.Config(

@@ -7,10 +7,11 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 from fastapi.responses import JSONResponse
+from starlette.requests import ClientDisconnect
 
 from model.contract import COST_SOURCES, OUTPUT_DTYPES, WIRE_DTYPES
 from service import codec
-from service.errors import ApiError
+from service.errors import ApiError, Disconnected
 from service.runtime import Runtime
 from service.settings import Settings
 from service.shm import Lease
@@ -95,10 +96,13 @@ async def read_body(request: Request, limit: int) -> bytearray:
     if size is not None and size > limit:
         raise codec.body_too_large(size, limit)
     buf = bytearray()  # grown chunk by chunk: a large realloc is a remap, and nothing is zero-filled up front
-    async for chunk in request.stream():
-        if len(buf) + len(chunk) > limit:
-            raise codec.body_too_large(None, limit)
-        buf += chunk
+    try:
+        async for chunk in request.stream():
+            if len(buf) + len(chunk) > limit:
+                raise codec.body_too_large(None, limit)
+            buf += chunk
+    except ClientDisconnect:
+        raise Disconnected(len(buf), "before its body was complete") from None
     return buf
 
 

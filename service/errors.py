@@ -1,4 +1,5 @@
-"""The one error type the service raises for a request it will not serve: a 4xx (or 503/504) with a message."""
+"""The one error type the service raises for a request it will not serve (a 4xx, or 5xx, with a message), and
+the one exception for a client that went away before its answer."""
 
 from __future__ import annotations
 
@@ -23,3 +24,15 @@ def unprocessable(message: str) -> ApiError:
 
 def overloaded(message: str, retry_after_s: int = 1) -> ApiError:
     return ApiError(503, message, {"Retry-After": str(retry_after_s)})
+
+
+class Disconnected(Exception):
+    """The client went away before its answer (closed the connection, cancelled the call, or let its deadline
+    pass): nothing is sent, and the request is counted under CLIENT_GONE and logged in one line."""
+
+    def __init__(self, received: int, when: str) -> None:
+        super().__init__(f"client went away after {received} bytes, {when}; nothing sent")
+        self.received, self.when = received, when
+
+
+CLIENT_GONE = 499  # the status a request whose client went away is counted under (nginx's "client closed request")

@@ -4,10 +4,16 @@
 the three inference paths (POST only) and runs them straight: token check, model lookup, one body buffer,
 decode, infer, encode, send. Everything else (ops routes, OpenAPI, docs, other methods) goes on to FastAPI,
 which still declares the three routes so that its OpenAPI document describes them.
+
+A client that goes away is noticed while its body arrives (the server's receive says `http.disconnect`) and,
+once the body is in, by one task per request that waits on receive for that message and then cancels the
+request's work: either way the request is counted as 499 (`Runtime.track`), logged in one line, and answered
+nothing.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
@@ -19,7 +25,7 @@ from starlette.responses import Response
 
 from service.codec import body_too_large
 from service.deps import check_token
-from service.errors import ApiError
+from service.errors import ApiError, Disconnected
 from service.model_api import Hold
 from service.runtime import Outcome, Runtime, Served
 
@@ -29,10 +35,6 @@ Scope = dict[str, Any]
 Receive = Callable[[], Awaitable[dict[str, Any]]]
 Send = Callable[[dict[str, Any]], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
-
-
-class Disconnected(Exception):
-    """The client went away before its body arrived: nothing is sent."""
 
 
 @dataclass(frozen=True)
@@ -55,10 +57,22 @@ class Call:
     hold: Hold  # the request's shared-memory lease (`hold.lease`), kept while a batch still reads the job
     outcome: Outcome
     receive: Receive
+    watcher: asyncio.Task | None = None  # waits for the client to go away once the body is in
+    gone: Disconnected | None = None  # set by the watcher when it did
 
     async def body(self) -> bytes | bytearray:
-        """The whole body, refused with 413 past max_body_bytes (before reading when Content-Length says so)."""
-        return await read_body(self.receive, self.headers.get("content-length"), self.runtime.settings.max_body_bytes)
+        """The whole body, refused with 413 past max_body_bytes (before reading when Content-Length says so);
+        from then on the client is watched: if it goes away, the request's work is cancelled."""
+        body = await read_body(self.receive, self.headers.get("content-length"), self.runtime.settings.max_body_bytes)
+        self.watcher = asyncio.ensure_future(self._watch(asyncio.current_task(), len(body)))
+        return body
+
+    async def _watch(self, work: asyncio.Task | None, received: int) -> None:
+        """After the body, a receive returns only when the client disconnects (or the response is complete: the
+        watcher is cancelled before any response is sent)."""
+        if (await self.receive())["type"] == "http.disconnect" and work is not None:
+            self.gone = Disconnected(received, "after its whole body, before the answer")
+            work.cancel()
 
 
 Handler = Callable[[Call], Awaitable[Reply]]
@@ -71,7 +85,7 @@ async def read_body(receive: Receive, declared: str | None, limit: int) -> bytes
         raise body_too_large(size, limit)
     message = await receive()
     if message["type"] == "http.disconnect":
-        raise Disconnected
+        raise _gone_uploading(0, size)
     first = message.get("body", b"")
     if not message.get("more_body", False):  # the common case: the whole body in one message, no copy
         if len(first) > limit:
@@ -87,8 +101,13 @@ async def read_body(receive: Receive, declared: str | None, limit: int) -> bytes
             break
         message = await receive()
         if message["type"] == "http.disconnect":
-            raise Disconnected
+            raise _gone_uploading(len(buf), size)
     return buf
+
+
+def _gone_uploading(received: int, declared: int | None) -> Disconnected:
+    of = f" of the {declared} declared" if declared is not None else " of a chunked body"
+    return Disconnected(received, f"before its body was complete ({received}{of})")
 
 
 def error_body(exc: ApiError) -> tuple[bytes, list[tuple[bytes, bytes]]]:
@@ -106,19 +125,15 @@ async def send_response(
 
 
 async def serve(runtime: Runtime, handler: Handler, model: str, scope: Scope, receive: Receive, send: Send) -> None:
-    """The one request pipeline of the inference routes: token, model, handler, metrics, response."""
+    """The one request pipeline of the inference routes: token, model, handler, metrics, response (none to a
+    client that went away)."""
     headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
     try:
         check_token(runtime.settings, headers.get("authorization"))  # before the metrics, as a route dependency was
-        with runtime.track(model) as outcome:
-            hold = Hold(runtime.lease())
-            try:
-                reply = await _guarded(
-                    handler, Call(runtime, runtime.served(model), model, headers, hold, outcome, receive)
-                )
-            finally:
-                hold.release()
-    except Disconnected:
+        with runtime.serving(model) as (outcome, hold):
+            call = Call(runtime, runtime.served(model), model, headers, hold, outcome, receive)
+            reply = await _watched(handler, call)
+    except Disconnected:  # counted and logged by track; nobody is left to read an answer
         return
     except ApiError as exc:
         content, extra = error_body(exc)
@@ -127,6 +142,20 @@ async def serve(runtime: Runtime, handler: Handler, model: str, scope: Scope, re
     extra = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in reply.headers.items()]
     extra.append((b"server-timing", outcome.server_timing().encode()))
     await send_response(send, 200, reply.content, reply.media_type, extra)
+
+
+async def _watched(handler: Handler, call: Call) -> Reply:
+    """The handler, its cancellation by the watcher turned into `Disconnected`; the watcher ends with it."""
+    try:
+        return await _guarded(handler, call)
+    except asyncio.CancelledError:
+        if call.gone is None:  # cancelled by the server (the drain's deadline): not the client's doing
+            raise
+        asyncio.current_task().uncancel()  # type: ignore[union-attr]  (the watcher's cancel, handled here)
+        raise call.gone from None
+    finally:
+        if call.watcher is not None:
+            call.watcher.cancel()
 
 
 async def _guarded(handler: Handler, call: Call) -> Reply:
@@ -165,8 +194,8 @@ async def respond(request: Request, handler: Handler, model: str) -> Response:
         sent.append(message)
 
     await serve(request.app.state.runtime, handler, model, request.scope, request.receive, send)
-    if not sent:  # the client went away: nobody reads this
-        return Response(status_code=400)
+    if not sent:  # the client went away (counted as 499): nobody reads this
+        return Response(status_code=499)
     start, body = sent
     headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in start["headers"]}
     return Response(body["body"], status_code=start["status"], headers=headers)

@@ -13,7 +13,7 @@ import numpy as np
 
 from service.admission import DecodePool
 from service.batching import Answer, Batcher, BatchLimits
-from service.errors import ApiError, overloaded
+from service.errors import CLIENT_GONE, ApiError, Disconnected, overloaded
 from service.metrics import Metrics
 from service.model_api import Hold, ModelAPI
 from service.settings import Settings
@@ -140,8 +140,20 @@ class Runtime:
         return answer
 
     @contextmanager
+    def serving(self, model: str) -> Iterator[tuple[Outcome, Hold]]:
+        """One inference request, HTTP or gRPC: counted by `track`, holding its shared-memory lease (`Hold`) until
+        neither the request nor a batch still running its job needs it (past a 504 or a client gone away)."""
+        with self.track(model) as outcome:
+            hold = Hold(self.lease())
+            try:
+                yield outcome, hold
+            finally:
+                hold.release()
+
+    @contextmanager
     def track(self, model: str) -> Iterator[Outcome]:
-        """Count the request under its status (200 or the ApiError's), with latencies when it ran."""
+        """Count the request under its status (200, the ApiError's, or 499 for a client gone away: logged in one
+        line), with latencies when it ran."""
         label = model if model in self.metrics.windows else "_unknown"
         gauge = self.metrics.inflight.labels(label)
         gauge.inc()
@@ -150,6 +162,10 @@ class Runtime:
             yield outcome
         except ApiError as exc:
             self.metrics.request_done(label, exc.status, outcome.total_s)
+            raise
+        except Disconnected as exc:
+            self.metrics.request_done(label, CLIENT_GONE, outcome.total_s)
+            log.info("%s: %s", label, exc)
             raise
         else:
             self.metrics.request_done(label, 200, outcome.total_s, outcome.queue_s, outcome.compute_s)

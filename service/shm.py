@@ -216,20 +216,26 @@ class Lease:
     """The regions one request reads or writes, held from its parsing until its outputs are placed.
 
     A region is kept as it was when the request first named it, so a name registered again meanwhile (possible
-    only once no request holds it) never redirects this request's bytes."""
+    only once no request holds it) never redirects this request's bytes. Once released, a lease takes no region
+    again: a body still decoding in a worker thread after its request ended (its client went away) would hold it
+    for ever."""
 
     def __init__(self, registry: Registry | None) -> None:
         self.registry = registry
         self.held: dict[str, Region] = {}
+        self.over = False  # released: the request has ended
 
     def _region(self, field: str, name: object) -> Region:
         if self.registry is None:
             raise bad_request(f"{field}: {DISABLED}")
-        if isinstance(name, str) and name in self.held:
-            return self.held[name]
-        region = self.registry.lease(field, name)
-        self.held[region.name] = region
-        return region
+        with self.registry.mutex:  # the decode thread and the loop's release
+            if self.over:
+                raise bad_request(f"{field}: the request ended before its shared memory was read")
+            if isinstance(name, str) and name in self.held:
+                return self.held[name]
+            region = self.registry.lease(field, name)
+            self.held[region.name] = region
+            return region
 
     def read(self, field: str, region: object, offset: int, size: int) -> np.ndarray:
         """`size` bytes at `offset` (an int >= 0, checked by the caller) of the region named `region`, copied."""
@@ -244,10 +250,15 @@ class Lease:
         self._region(field, region).write(field, offset, array)
 
     def release(self) -> None:
-        """Let go of every region (idempotent): once the outputs are placed, or the request failed."""
-        for region in self.held.values():
-            self.registry.release(region)  # type: ignore[union-attr]  (nothing is held without a registry)
-        self.held.clear()
+        """Let go of every region, for good (idempotent): once the outputs are placed, or the request failed."""
+        if self.registry is None:  # nothing is held without a registry
+            self.over = True
+            return
+        with self.registry.mutex:
+            self.over = True
+            for region in self.held.values():
+                self.registry.release(region)
+            self.held.clear()
 
     def __enter__(self) -> Lease:
         return self

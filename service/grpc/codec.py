@@ -2,7 +2,8 @@
 
 Each input becomes the JSON header entry the HTTP decoder reads, its raw bytes that entry's binary tail, so
 both protocols accept and refuse alike and name the same fields. Parameters arrive as InferParameter values;
-`outputs` (a list over HTTP) is a comma-separated string here, or the request's requested outputs.
+`outputs` (a list over HTTP) is a comma-separated string here, or the request's requested outputs. Output
+regions are checked and leased as the request is decoded, before any inference, as the HTTP decoder does.
 """
 
 from __future__ import annotations
@@ -66,11 +67,12 @@ def decode(request: Any, raws: list[memoryview], max_bytes: int, lease: Lease) -
         arrays[name] = array
     if used != len(raws):
         raise bad_request(f"raw_input_contents: {len(raws)} entries for {used} inputs that take raw contents")
-    return _request(request, arrays)
+    return _request(request, arrays, lease)
 
 
-def _request(request: Any, arrays: dict[str, np.ndarray]) -> kserve.InferRequest:
-    """The parameters and requested outputs, as the HTTP decoder reads them from the JSON header."""
+def _request(request: Any, arrays: dict[str, np.ndarray], lease: Lease) -> kserve.InferRequest:
+    """The parameters and requested outputs, as the HTTP decoder reads them from the JSON header; each output
+    region checked (registered, writable, the range inside it) and leased now."""
     parameters = _parameters(request.parameters)
     _, timeout_s = kserve._standard_parameters(parameters)  # the HTTP decoder's checks of Triton's parameters
     model_params = {k: v for k, v in parameters.items() if k not in kserve.STANDARD}
@@ -78,6 +80,8 @@ def _request(request: Any, arrays: dict[str, np.ndarray]) -> kserve.InferRequest
         model_params["outputs"] = [o.strip() for o in model_params["outputs"].split(",") if o.strip()]
     requested = [{"name": o.name, "parameters": _parameters(o.parameters)} for o in request.outputs] or None
     outputs, placed = kserve._outputs(requested, True)
+    for name, where in placed.items():
+        lease.reserve(f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset, where.byte_size)
     return kserve.InferRequest(request.id or None, arrays, model_params, outputs, True, placed, timeout_s)
 
 

@@ -3,6 +3,12 @@
 Every RPC goes through the same runtime the HTTP routes use (engines, batcher, metrics, shared-memory registry,
 token, limits), and an ApiError leaves as the gRPC code of its status with the same message. ModelInfer reads
 and writes its tensors as raw bytes without protobuf's copies (`wire.py`); the other RPCs use plain messages.
+
+ModelInfer is one request as `Runtime.serving` sees it, as over HTTP: its shared-memory lease (`Hold`) lasts while
+a batch still runs its job, output regions are checked and leased when it is parsed, and a call that its client
+cancels or lets pass its deadline (gRPC cancels the handler then) is counted as 499 and logged in one line. The
+shared-memory RPCs need `PLANS_SHM_TOKEN` when it is set, in the `plans-shm-token` metadata (HTTP's
+`Plans-Shm-Token` header; gRPC metadata keys are lower case).
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ import asyncio
 import functools
 import hmac
 import logging
+import weakref
 from collections.abc import Awaitable, Callable
 from importlib.metadata import version
 from typing import Any
@@ -19,22 +26,27 @@ import grpc
 
 from service import kserve
 from service.drain import Drain
-from service.errors import ApiError, bad_request
+from service.errors import ApiError, Disconnected, bad_request
 from service.grpc import codec
 from service.grpc.messages import SERVICE, message, rpc_types
 from service.grpc.status import code_for
 from service.grpc.wire import split_request
-from service.runtime import Runtime
+from service.model_api import Hold
+from service.runtime import Outcome, Runtime
 from service.shm import DISABLED, Registry
 
 log = logging.getLogger("plans.grpc")
 VERSION = version("plans")
 STOP_GRACE_S = 1.0  # on shutdown: how long calls in flight may take (the HTTP drain has waited already)
+DEADLINE_SLACK_S = 0.25  # see _why_cancelled
+SHM_TOKEN_KEY = "plans-shm-token"  # the metadata key of PLANS_SHM_TOKEN: HTTP's Plans-Shm-Token header, lower case
 Handler = Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]
+SERVICERS: weakref.WeakKeyDictionary[grpc.aio.Server, Servicer] = weakref.WeakKeyDictionary()  # each server's
 
 
-def guarded(authorized: bool) -> Callable[[Handler], Handler]:
-    """Count the call for the drain, check the token when `authorized`, and turn an ApiError into its gRPC code."""
+def guarded(authorized: bool, shm: bool = False) -> Callable[[Handler], Handler]:
+    """Count the call for the drain, check the token when `authorized` (and the shared-memory token when `shm`),
+    and turn an ApiError into its gRPC code; a client gone away (counted by the runtime) ends as a cancelled call."""
 
     def wrap(method: Handler) -> Handler:
         @functools.wraps(method)
@@ -45,9 +57,13 @@ def guarded(authorized: bool) -> Callable[[Handler], Handler]:
                     raise ApiError(503, "server: draining for shutdown; retry (another replica will answer)")
                 if authorized:
                     self.check_token(context)
+                if shm:
+                    self.check_shm_token(context)
                 return await method(self, request, context)
             except ApiError as exc:
                 await context.abort(code_for(exc.status), exc.message)
+            except Disconnected:  # gRPC cancelled the call: it ends so, quietly (another error would be logged)
+                raise asyncio.CancelledError from None
             except Exception as exc:  # a bug, not the client's fault: INTERNAL (gRPC would say UNKNOWN)
                 log.exception("%s failed", method.__name__)
                 await context.abort(grpc.StatusCode.INTERNAL, f"server: {type(exc).__name__}: {exc}")
@@ -64,17 +80,26 @@ class Servicer:
 
     def __init__(self, runtime: Runtime, drain: Drain) -> None:
         self.runtime, self.drain = runtime, drain
+        self.stopping = False  # set on shutdown: calls cancelled from then on are not the clients' doing
 
     def check_token(self, context: grpc.aio.ServicerContext) -> None:
         """UNAUTHENTICATED unless the `authorization: Bearer <api_token>` metadata matches (constant-time)."""
         token = self.runtime.settings.api_token
         if token is None:
             return
-        given = dict(context.invocation_metadata() or ()).get("authorization", "")
-        scheme, _, value = given.partition(" ")
+        scheme, _, value = _metadata(context, "authorization").partition(" ")
         matches = hmac.compare_digest(value.strip().encode(), token.get_secret_value().encode())
         if scheme.lower() != "bearer" or not matches:
             raise ApiError(401, "authorization: missing or wrong bearer token (send `authorization: Bearer <token>`)")
+
+    def check_shm_token(self, context: grpc.aio.ServicerContext) -> None:
+        """UNAUTHENTICATED unless the `plans-shm-token` metadata matches PLANS_SHM_TOKEN (constant-time), as the
+        HTTP shared-memory routes check their header; nothing to check without one."""
+        token = self.runtime.settings.shm_token
+        if token is None:
+            return
+        if not hmac.compare_digest(_metadata(context, SHM_TOKEN_KEY).encode(), token.get_secret_value().encode()):
+            raise ApiError(401, f"{SHM_TOKEN_KEY}: missing or wrong shared-memory token (PLANS_SHM_TOKEN)")
 
     # -- health and metadata -------------------------------------------------------------------------
     @guarded(authorized=False)
@@ -117,22 +142,26 @@ class Servicer:
     # -- inference -----------------------------------------------------------------------------------
     @guarded(authorized=True)
     async def ModelInfer(self, body: bytes, context: grpc.aio.ServicerContext) -> bytes:
-        """The V2 HTTP infer path with a gRPC decoder and encoder; the call's deadline bounds its wait in the queue."""
+        """The V2 HTTP infer path with a gRPC decoder and encoder. At the call's deadline, or when its client
+        cancels it, gRPC cancels this handler: the job leaves the queue (a running batch keeps the lease)."""
         request, raws = split_request(body)
-        model, runtime = request.model_name, self.runtime
-        with runtime.track(model) as outcome, runtime.lease() as lease:
-            served = runtime.served(model)
-            parsed = codec.decode(request, raws, runtime.settings.max_body_bytes, lease)
-            parameters = dict(parsed.parameters)
-            if parsed.outputs is not None:
-                parameters["outputs"] = list(parsed.outputs)
+        with self.runtime.serving(request.model_name) as (outcome, hold):
             try:
-                async with asyncio.timeout(context.time_remaining()):  # None: the call has no deadline
-                    answer = await runtime.infer(served, parsed.arrays, parameters, outcome)
-            except TimeoutError:
-                raise ApiError(504, "deadline: passed before the answer came (the call left the queue)") from None
-            arrays = answer.outputs()
-            return codec.encode(model, parsed, arrays, outcome.timing(), lease)
+                return await self._infer(request, raws, outcome, hold)
+            except asyncio.CancelledError:
+                if self.stopping:
+                    raise
+                raise Disconnected(len(body), _why_cancelled(context.time_remaining())) from None
+
+    async def _infer(self, request: Any, raws: list[memoryview], outcome: Outcome, hold: Hold) -> bytes:
+        model, runtime = request.model_name, self.runtime
+        served = runtime.served(model)
+        parsed = codec.decode(request, raws, runtime.settings.max_body_bytes, hold.lease)  # output regions leased
+        parameters = dict(parsed.parameters)
+        if parsed.outputs is not None:
+            parameters["outputs"] = list(parsed.outputs)
+        answer = await runtime.infer(served, parsed.arrays, parameters, outcome, hold, timeout_s=parsed.timeout_s)
+        return codec.encode(model, parsed, answer.outputs(), outcome.timing(), hold.lease)
 
     # -- system shared memory ------------------------------------------------------------------------
     def registry(self) -> Registry:
@@ -140,23 +169,35 @@ class Servicer:
             raise bad_request(f"system shared memory: {DISABLED}")
         return self.runtime.shm
 
-    @guarded(authorized=True)
+    @guarded(authorized=True, shm=True)
     async def SystemSharedMemoryRegister(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         body = {"key": request.key, "offset": request.offset, "byte_size": request.byte_size}
         self.registry().register(request.name, body)
         return message("SystemSharedMemoryRegisterResponse")()
 
-    @guarded(authorized=True)
+    @guarded(authorized=True, shm=True)
     async def SystemSharedMemoryUnregister(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         self.registry().unregister(request.name or None)  # no name: every region
         return message("SystemSharedMemoryUnregisterResponse")()
 
-    @guarded(authorized=True)
+    @guarded(authorized=True, shm=True)
     async def SystemSharedMemoryStatus(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         reply = message("SystemSharedMemoryStatusResponse")()
         for region in self.registry().status(request.name or None):
             reply.regions[region["name"]].CopyFrom(reply.RegionStatus(**region))
         return reply
+
+
+def _why_cancelled(remaining: float | None) -> str:
+    """Why gRPC cancelled a call, from the time its deadline had left (None: it had none). The client's own timer
+    usually fires first and cancels the call a moment before the server's copy of the deadline (that copy starts
+    when the headers arrive): a cancel within DEADLINE_SLACK_S of the deadline is the deadline's."""
+    return "its deadline passed" if remaining is not None and remaining <= DEADLINE_SLACK_S else "it cancelled the call"
+
+
+def _metadata(context: grpc.aio.ServicerContext, key: str) -> str:
+    """The call's metadata value under `key` ("" when absent)."""
+    return dict(context.invocation_metadata() or ()).get(key, "")
 
 
 RAW_METHODS = ("ModelInfer",)  # bytes in, bytes out: wire.py does the (de)serializing
@@ -200,7 +241,8 @@ async def start(runtime: Runtime, drain: Drain) -> grpc.aio.Server | None:
     limit = s.max_body_bytes
     options = [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit)]
     server = grpc.aio.server(options=options)
-    server.add_generic_rpc_handlers((handlers(Servicer(runtime, drain)),))
+    servicer = SERVICERS[server] = Servicer(runtime, drain)
+    server.add_generic_rpc_handlers((handlers(servicer),))
     where = address(s.grpc_host, s.grpc_port)
     try:
         bound = server.add_insecure_port(where)
@@ -215,4 +257,5 @@ async def start(runtime: Runtime, drain: Drain) -> grpc.aio.Server | None:
 
 async def stop(server: grpc.aio.Server | None) -> None:
     if server is not None:
+        SERVICERS[server].stopping = True
         await server.stop(STOP_GRACE_S)

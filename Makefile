@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test lint grpc-stubs test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak
+.PHONY: run test lint grpc-stubs test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak bench-checks
 
 $(VENV): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -48,8 +48,12 @@ bench-load: $(VENV) bench-deps
 bench-peers: $(VENV) bench-deps
 	$(BIN)/plans-bench peers
 
+# 5% hostile requests mixed in (bench/hostile.py); shared memory on, so that its hostile kinds run too
 bench-soak: $(VENV) bench-deps
-	$(BIN)/plans-bench soak
+	$(BIN)/plans-bench soak --service-env PLANS_SHARED_MEMORY=true
+
+bench-checks: $(VENV)
+	$(BIN)/plans-bench checks
 
 clean:
 	rm -rf $(VENV) build *.egg-info

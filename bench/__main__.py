@@ -1,4 +1,4 @@
-"""`plans-bench latency | load | peers | profile | soak`: measure, print the table, write JSON + markdown + PNG
+"""`plans-bench latency | load | peers | profile | soak | checks`: measure, print the table, write JSON + markdown + PNG
 to --out; `plans-bench targets`: the headline (each target's measured ratio) from the latest results, as
 out/README.md."""
 
@@ -15,6 +15,7 @@ SUBCOMMANDS = (
     Subcommand("peers", "this service against KServe, LitServe and Triton, same graph and load", "bench.peers.compare"),
     Subcommand("profile", "py-spy profile of the server under sequential B=1 requests", "bench.profile"),
     Subcommand("soak", "N clients for minutes: throughput, p99, errors and the server's RSS over time", "bench.soak"),
+    Subcommand("checks", "what each defence of issue 14 costs a valid request, timed in process", "bench.checks"),
     Subcommand("targets", "the headline: each target's measured ratio, from the latest results", "bench.targets"),
 )
 

@@ -1,0 +1,369 @@
+"""Hostile requests mixed into a soak's valid traffic (issue 14), each checked against the answer it must get.
+
+`Mix` runs an asyncio loop in a thread of the bench process. Every `tick_s` it reads how many valid requests the
+server has answered with 200 (its own `plans_request_total` counter on `/metrics`: the hostile ones all get a 4xx)
+and sends enough hostile requests, round-robin over the kinds, to keep them at `share` of all requests in the
+current slice. Every request is raw HTTP/1.1 on its own connection (`Connection: close`), so that a body can lie
+about its length or stop half-way. The bodies are built here, small and explicit, not imported from the tests:
+the bench is shipped, the tests are not.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import os
+import struct
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from bench import report, wire
+from service import codec
+from service.settings import Settings
+from service.shm_region import SHM_DIR
+
+TRUE = ("1", "true", "t", "yes", "y", "on")  # what pydantic reads as true for PLANS_SHARED_MEMORY
+JSON_ITEMS = codec.JSON_MAX_ITEMS + 1  # one value over what the service parses: refused from the bytes (413)
+DEPTH = 200_000  # far past the JSON parser's recursion limit
+STALL_BYTES = 64 << 10  # what a stalled upload sends of its body before it stops
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One hostile request: the bytes sent on a fresh connection, and the answer it must get."""
+
+    name: str
+    what: str  # one line for the table
+    data: bytes  # request line, headers, and as much body as is ever sent
+    status: int
+    text: str  # the error message must contain it (it names the field or the setting)
+    within_s: tuple[float, float] | None = None  # the answer must come this long after the connection opened
+
+
+@dataclass(frozen=True)
+class Record:
+    """One hostile request's outcome; `bad` says what was wrong with its answer (None: as expected)."""
+
+    slice: int  # -1: the warm-up
+    kind: str
+    status: int
+    ms: float
+    bad: str | None
+
+
+def setting(env: dict[str, str], name: str) -> str:
+    """A service setting as the server under test sees it: `env`'s value, else the service's default."""
+    return env.get(f"PLANS_{name.upper()}", str(Settings.model_fields[name].default))
+
+
+def head(method: str, path: str, content_type: str, length: int, extra: str = "") -> bytes:
+    return (
+        f"{method} {path} HTTP/1.1\r\nHost: plans\r\nContent-Type: {content_type}\r\n"
+        f"Content-Length: {length}\r\nConnection: close\r\n{extra}\r\n"
+    ).encode()
+
+
+def post(path: str, content_type: str, body: bytes) -> bytes:
+    return head("POST", path, content_type, len(body)) + body
+
+
+# -- the bodies ---------------------------------------------------------------------------------------------------
+def msgpack_bomb(size: int) -> bytes:
+    """`size` bytes: a msgpack array32 that claims size - 5 items, each an empty map (one byte, 0x80, apiece)."""
+    return b"\xdd" + struct.pack(">I", size - 5) + b"\x80" * (size - 5)
+
+
+def json_flat_bomb(items: int) -> bytes:
+    """`items` zeros in one flat JSON list where bev goes: two bytes each, and 32 as Python objects."""
+    return b'{"inputs": {"bev": [' + b"0," * (items - 1) + b"0]}}"
+
+
+def json_deep(depth: int) -> bytes:
+    """A JSON list nested `depth` levels deep, one zero at the bottom."""
+    return b'{"inputs": {"bev": ' + b"[" * depth + b"0" + b"]" * depth + b"}}"
+
+
+def v1_msgpack(inputs: dict[str, np.ndarray], parameters: dict) -> bytes:
+    """A v1 msgpack request of exactly these arrays (whatever their dtype and shape)."""
+    tensors = {n: codec.encode_tensor(a, codec.MSGPACK) for n, a in inputs.items()}
+    return msgpack.packb({"inputs": tensors, "parameters": parameters}, use_bin_type=True)
+
+
+def wrong_dtype(feeds: dict[str, np.ndarray]) -> tuple[str, bytes]:
+    """The valid request with its smallest float32 input (not bev) sent as int64: its name and the body."""
+    inputs, params = wire.split_feeds(feeds)
+    name = min((n for n, a in inputs.items() if a.dtype == np.float32 and n != "bev"), key=lambda n: inputs[n].size)
+    return name, v1_msgpack({**inputs, name: inputs[name].astype(np.int64)}, params)
+
+
+def wrong_shape(feeds: dict[str, np.ndarray]) -> bytes:
+    """The valid request with one bev channel too few (the channel count is fixed by the graph)."""
+    inputs, params = wire.split_feeds(feeds)
+    return v1_msgpack({**inputs, "bev": inputs["bev"][:, :-1]}, params)
+
+
+# -- the kinds ----------------------------------------------------------------------------------------------------
+def kinds(
+    feeds: dict[str, np.ndarray], model: str, env: dict[str, str], bomb_bytes: int, foreign_key: str
+) -> tuple[list[Kind], list[str]]:
+    """Every hostile kind the server under test can be sent, and a note for each kind skipped."""
+    predict = f"/v1/models/{model}/predict"
+    valid = wire.msgpack_body(feeds).data
+    timeout_s = float(setting(env, "body_timeout_s"))
+    limit = int(setting(env, "max_body_bytes"))
+    dtype_input, dtype_body = wrong_dtype(feeds)
+
+    def v1(name: str, what: str, fmt: str, body: bytes, status: int, text: str) -> Kind:
+        return Kind(name, what, post(predict, fmt, body), status, text)
+
+    out = [
+        v1(
+            "msgpack-bomb",
+            f"array32 of {bomb_bytes - 5} empty maps",
+            codec.MSGPACK,
+            msgpack_bomb(bomb_bytes),
+            400,
+            "body:",
+        ),
+        v1("json-flat-bomb", f"{JSON_ITEMS} zeros as bev", codec.JSON, json_flat_bomb(JSON_ITEMS), 413, "body:"),
+        v1("json-deep", f"bev nested {DEPTH} lists deep", codec.JSON, json_deep(DEPTH), 400, "body:"),
+        v1("wrong-dtype", f"{dtype_input} as int64", codec.MSGPACK, dtype_body, 422, f"inputs.{dtype_input}.dtype"),
+        v1("wrong-shape", "bev with one channel too few", codec.MSGPACK, wrong_shape(feeds), 422, "inputs.bev"),
+        v1("truncated-msgpack", "the valid body cut in half", codec.MSGPACK, valid[: len(valid) // 2], 400, "body:"),
+        Kind(
+            "oversize-length",
+            f"Content-Length {limit + 1}, no body",
+            head("POST", predict, codec.MSGPACK, limit + 1),
+            413,
+            "PLANS_MAX_BODY_BYTES",
+        ),
+        Kind(
+            "stalled-upload",
+            f"the valid body's length declared, {min(STALL_BYTES, len(valid) // 2)} bytes sent, then nothing",
+            head("POST", predict, codec.MSGPACK, len(valid)) + valid[: min(STALL_BYTES, len(valid) // 2)],
+            408,
+            "PLANS_BODY_TIMEOUT_S",
+            (timeout_s - 0.5, timeout_s + 5.0),  # the issue's bound: closed within PLANS_BODY_TIMEOUT_S + 5 s
+        ),
+    ]
+    if setting(env, "shared_memory").lower() not in TRUE:
+        return out, ["shm-foreign-key, shm-absent-object: skipped, the server has shared memory off"]
+    prefix = setting(env, "shm_key_prefix")
+    token = env.get("PLANS_SHM_TOKEN")
+    extra = f"Plans-Shm-Token: {token}\r\n" if token else ""
+    for name, key, what in (
+        ("shm-foreign-key", foreign_key, f"a real /dev/shm object outside {prefix!r}"),
+        ("shm-absent-object", f"{prefix}bench_absent_{os.getpid()}", f"a key under {prefix!r} naming no object"),
+    ):
+        body = json.dumps({"key": key, "byte_size": 64}).encode()
+        path = f"/v2/systemsharedmemory/region/{name}-{os.getpid()}/register"
+        out.append(
+            Kind(name, what, head("POST", path, codec.JSON, len(body), extra) + body, 403, "may not be registered")
+        )
+    return out, []
+
+
+def judge(kind: Kind, status: int, error: str, elapsed_s: float) -> str | None:
+    """What is wrong with an answer to `kind`, or None when it is the expected one."""
+    if status != kind.status:
+        return f"status {status or 'none'}, expected {kind.status}"
+    if kind.text not in error:
+        return f"error {error[:100]!r} does not name {kind.text!r}"
+    if kind.within_s is not None and not kind.within_s[0] <= elapsed_s <= kind.within_s[1]:
+        return f"answered and closed after {elapsed_s:.2f} s, expected {kind.within_s[0]:g} to {kind.within_s[1]:g} s"
+    return None
+
+
+async def exchange(host: str, port: int, data: bytes, timeout_s: float) -> tuple[int, bytes, float]:
+    """Send `data` on a new connection and read until the server closes it: (status, body, seconds); status 0
+    when no answer came within `timeout_s`."""
+    start = time.perf_counter()
+    try:
+        async with asyncio.timeout(timeout_s):
+            reader, writer = await asyncio.open_connection(host, port)
+            try:
+                writer.write(data)
+                try:
+                    await writer.drain()
+                except OSError:  # answered and closed before all was sent: the answer may still be there
+                    pass
+                raw = await reader.read()
+            finally:
+                writer.close()
+    except (TimeoutError, OSError):
+        return 0, b"", time.perf_counter() - start
+    top, _, body = raw.partition(b"\r\n\r\n")
+    code = top.split(b" ", 2)[1] if top.startswith(b"HTTP/1.1 ") else b""
+    return int(code) if code.isdigit() else 0, body, time.perf_counter() - start
+
+
+def error_of(body: bytes) -> str:
+    """The `error` of a JSON error answer (every error of the service is `{"error": "..."}`), else its start."""
+    try:
+        return str(json.loads(body).get("error", ""))
+    except (ValueError, AttributeError):
+        return body[:200].decode(errors="replace")
+
+
+def valid_answers(metrics: str, model: str) -> int:
+    """`model`'s count of 200 answers in a Prometheus text exposition (labels in any order; 0 before the first)."""
+    for line in metrics.splitlines():
+        name, _, rest = line.partition("{")
+        labels, _, value = rest.partition("} ")
+        if name == "plans_request_total" and {f'model="{model}"', 'status="200"'} <= set(labels.split(",")):
+            return int(float(value))
+    return 0
+
+
+class Mix:
+    """Hostile requests at `share` of all requests, paced to the valid answers the server counts, in a thread."""
+
+    def __init__(
+        self,
+        url: str,
+        feeds: dict[str, np.ndarray],
+        env: dict[str, str],
+        model: str,
+        share: float,
+        bomb_bytes: int = 8 << 20,
+        max_inflight: int = 64,  # stalled uploads hold a slot for PLANS_BODY_TIMEOUT_S each
+        tick_s: float = 0.5,
+    ) -> None:
+        host, port = url.removeprefix("http://").split(":")
+        self.host, self.port, self.model = host, int(port), model
+        self.ratio = share / (1.0 - share)  # hostile per valid request
+        self.max_inflight, self.tick_s = max_inflight, tick_s
+        self.foreign = foreign_path(os.getpid())  # outside any sensible PLANS_SHM_KEY_PREFIX
+        self.kinds: list[Kind] = []
+        self.skipped: list[str] = []
+        if share > 0:  # share 0: a Mix that sends nothing, so that the soak has one code path
+            self.kinds, self.skipped = kinds(feeds, model, env, bomb_bytes, "/" + self.foreign.name)
+        self.answer_s = float(setting(env, "body_timeout_s")) + 15.0  # the slowest kind's bound, with room
+        self.records: list[Record] = []
+        self.sent: Counter[int] = Counter()  # per slice
+        self.metrics_failures = 0
+        self.slice, self._stopping = -1, False
+        self._base: int | None = None  # the valid count at the start of the slice
+        self._last: int | None = None  # the valid count last read
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> Mix:
+        if self.kinds:
+            self.foreign.write_bytes(b"\0" * 64)
+            self.loop = asyncio.new_event_loop()
+            self._thread = threading.Thread(target=self.loop.run_until_complete, args=(self._main(),), daemon=True)
+            self._thread.start()
+        return self
+
+    def begin(self, index: int) -> None:
+        """Slice `index` starts: the share is kept from here on against this slice's valid answers."""
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self._begin, index)
+
+    def _begin(self, index: int) -> None:
+        # counted from the last count read (up to a tick old): the valid answers since then, which the old slice
+        # has not matched, are matched in this one; None before the first read
+        self.slice, self._base = index, self._last
+
+    def __exit__(self, *exc: object) -> None:
+        if self.loop is None or self._thread is None:
+            return
+        self.loop.call_soon_threadsafe(setattr, self, "_stopping", True)
+        self._thread.join(timeout=self.answer_s + 10)
+        self.foreign.unlink(missing_ok=True)
+        if not self._thread.is_alive():
+            self.loop.close()
+
+    async def _main(self) -> None:
+        """Each tick: read the valid count, then send what is due, as fast as `max_inflight` slots free up."""
+        slots, pending = asyncio.Semaphore(self.max_inflight), set()
+        cycle = itertools.cycle(self.kinds)
+        loop = asyncio.get_running_loop()
+        while not self._stopping:
+            tick_end = loop.time() + self.tick_s
+            valid = await self._valid_answers()
+            if valid is not None:
+                self._last = valid
+                if self._base is None:
+                    self._base = valid
+            due = 0 if valid is None else round(self.ratio * (valid - self._base)) - self.sent[self.slice]
+            while due > 0 and not self._stopping:
+                try:
+                    async with asyncio.timeout(max(tick_end - loop.time(), 0.001)):
+                        await slots.acquire()
+                except TimeoutError:
+                    break  # every slot busy for the whole tick: the share falls short, and the table says so
+                task = asyncio.create_task(self._one(self.slice, next(cycle)))
+                pending.add(task)
+                task.add_done_callback(lambda t: (pending.discard(t), slots.release()))
+                self.sent[self.slice] += 1
+                due -= 1
+            await asyncio.sleep(max(tick_end - loop.time(), 0.0))
+        if pending:
+            await asyncio.wait(pending, timeout=self.answer_s)
+
+    async def _one(self, index: int, kind: Kind) -> None:
+        status, body, seconds = await exchange(self.host, self.port, kind.data, self.answer_s)
+        bad = judge(kind, status, error_of(body), seconds)
+        self.records.append(Record(index, kind.name, status, seconds * 1e3, bad))
+
+    async def _valid_answers(self) -> int | None:
+        """The server's count of this model's 200 answers (None when /metrics could not be read)."""
+        status, text, _ = await exchange(self.host, self.port, head("GET", "/metrics", "text/plain", 0), 10.0)
+        if status != 200:
+            self.metrics_failures += 1
+            return None
+        return valid_answers(text.decode(errors="replace"), self.model)
+
+
+def by_kind(kinds: list[Kind], records: list[Record]) -> list[dict]:
+    """One row per kind: sent, as expected, the statuses seen, latency, and the first wrong answer."""
+    rows = []
+    for kind in kinds:
+        mine = [r for r in records if r.kind == kind.name]
+        bad = [r for r in mine if r.bad is not None]
+        ms = [r.ms for r in mine]
+        rows.append(
+            {
+                "kind": kind.name,
+                "what": kind.what,
+                "expected": kind.status,
+                "sent": len(mine),
+                "as_expected": len(mine) - len(bad),
+                "bad": len(bad),
+                "statuses": dict(sorted(Counter(r.status for r in mine).items())),
+                "p50_ms": float(np.median(ms)) if ms else None,
+                "max_ms": max(ms) if ms else None,
+                "first_bad": bad[0].bad if bad else None,
+            }
+        )
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    cols = [
+        ("kind", "kind", "s"),
+        ("sent as", "what", "s"),
+        ("expected", "expected", "d"),
+        ("sent", "sent", "d"),
+        ("as expected", "as_expected", "d"),
+        ("wrong", "bad", "d"),
+        ("p50 ms", "p50_ms", ".1f"),
+        ("max ms", "max_ms", ".1f"),
+    ]
+    text = report.table(rows, cols)
+    wrong = [f"- {r['kind']}: {r['first_bad']}" for r in rows if r["first_bad"]]
+    return text + ("\n\nFirst wrong answer of each kind:\n" + "\n".join(wrong) if wrong else "")
+
+
+def foreign_path(pid: int) -> Path:
+    """Where a Mix of process `pid` keeps its foreign shared-memory object (the tests check it is gone)."""
+    return SHM_DIR / f"bench_foreign_{pid}"

@@ -35,6 +35,16 @@ class PlanSConfig:
     decoder_hidden: int = 32  # width of the light conv head
     rule_sigma: float = 1.0  # Gaussian smoothing of rule masks, in cost-grid cells
     weight_decay: float = 1e-4  # AdamW, as in the paper
+    # ablation switches (issue 16); the defaults are the shipped behaviour, so older checkpoints load unchanged
+    cost_target: str = "styled"  # BCE target: "styled" (margin of the scene's style) or "style_free" (paper's)
+    target_sigma_m: float = 1.0  # Gaussian smoothing of the style_free target, metres (resolution-free)
+    host_future: str = "oracle"  # host's predicted occupancy: "oracle" (true future), "noisy" or "lagged"
+    use_film: bool = True  # False: the decoder without dual AdaFiLM (style and ego inputs kept, unread)
+    use_style: bool = True  # False: the decoder always sees the neutral style code (training and evaluation)
+    cost_loss_weight: float = 1.0  # weight of the cost BCE; 0 trains on the planning loss alone
+
+    def __post_init__(self) -> None:
+        check_ablations(self)
 
     @property
     def name(self) -> str:
@@ -100,14 +110,37 @@ class ResWorldConfig(PlanSConfig):
     ffn_hidden: int = 512
     use_prior: bool = True  # upstream interface (ablation switch)
     use_gate: bool = True  # downstream interface (ablation switch)
+    # > 0: a linear head on the GRU code predicts the kinematic style score of its history, an auxiliary loss of
+    # this weight (training only: the head is in the checkpoint, not in any exported graph); 0 builds no head
+    style_aux_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.grid_h % self.prior_grid or self.grid_w % self.prior_grid:
             raise ValueError(f"grid {self.grid_h}x{self.grid_w} must be a multiple of prior_grid={self.prior_grid}")
 
     @property
     def neutral_style(self) -> torch.Tensor:
         return torch.zeros(self.style_dim)
+
+
+COST_TARGETS = ("styled", "style_free")
+HOST_FUTURES = ("oracle", "noisy", "lagged")
+
+
+def check_ablations(cfg: PlanSConfig) -> None:
+    """Refuse an ablation switch outside its choices, naming the field (plans-train --set makes it a usage error)."""
+    for name, choices in (("cost_target", COST_TARGETS), ("host_future", HOST_FUTURES)):
+        if getattr(cfg, name) not in choices:
+            raise ValueError(f"{name}={getattr(cfg, name)!r}: expected one of {', '.join(choices)}")
+    for name in ("use_film", "use_style"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ValueError(f"{name}={getattr(cfg, name)!r}: expected true or false")
+    for name, positive in (("cost_loss_weight", False), ("target_sigma_m", True)):
+        value = getattr(cfg, name)
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not number or value < 0 or (positive and value == 0):
+            raise ValueError(f"{name}={value!r}: expected a number {'> 0' if positive else '>= 0'}")
 
 
 PRESETS: dict[str, type[PlanSConfig]] = {"wote": WoteConfig, "resworld": ResWorldConfig}

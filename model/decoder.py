@@ -34,17 +34,24 @@ class ConvHead(nn.Module):
 
 
 class CostMapDecoder(nn.Module):
-    """M_hat = Head(DualAdaFiLM(F; s, e)), M = sigmoid(M_hat)."""
+    """M_hat = Head(DualAdaFiLM(F; s, e)), M = sigmoid(M_hat). The ablations (cfg.use_film, cfg.use_style) act here,
+    so training, evaluation and the exported graphs (whose inputs stay the same) all see them."""
 
     def __init__(self, cfg: PlanSConfig) -> None:
         super().__init__()
-        self.film = DualAdaFiLM(
-            channels=cfg.bev_channels, style_dim=cfg.style_dim, ego_dim=EGO_DIM, hidden=cfg.film_hidden
+        self.use_style = cfg.use_style
+        self.film = (
+            DualAdaFiLM(channels=cfg.bev_channels, style_dim=cfg.style_dim, ego_dim=EGO_DIM, hidden=cfg.film_hidden)
+            if cfg.use_film
+            else None  # no AdaFiLM: the head reads the host features as they are; style and ego reach nothing
         )
         self.head = ConvHead(in_ch=cfg.bev_channels, hidden=cfg.decoder_hidden, out_ch=NUM_CHANNELS)
         self.register_buffer("ego_scale", torch.tensor(cfg.ego_scale), persistent=False)
+        self.register_buffer("neutral_style", cfg.neutral_style.clone(), persistent=False)
 
     def forward(self, bev: torch.Tensor, style: torch.Tensor, ego: torch.Tensor) -> CostMap:
-        f = self.film(bev, style, ego / self.ego_scale)  # (B, C, H, W)
+        if not self.use_style:  # the style branch always sees the neutral code, whatever the caller sends
+            style = self.neutral_style.to(style).expand_as(style)
+        f = bev if self.film is None else self.film(bev, style, ego / self.ego_scale)  # (B, C, H, W)
         logits = self.head(f)  # (B, 4, H, W)
         return CostMap(logits, torch.sigmoid(logits))

@@ -12,7 +12,8 @@ from model.cli import HelpFormatter
 from model.eval.report import markdown, write_report
 
 TRAIN_MODEL = "plans-train --preset PRESET --out DIR"
-TRAIN_VARIANT = "plans-train --preset resworld --steps 150 --set use_prior=BOOL --set use_gate=BOOL --out DIR"
+# a variant trained like for like: the shipped settings (1000 steps, batch 4, 50 x 50) with its switches
+TRAIN_VARIANT = "plans-train --preset resworld --set use_prior=BOOL --set use_gate=BOOL --out DIR"
 
 
 def checkpoint_file(flag: str, path: Path, train: str) -> Path:
@@ -48,7 +49,8 @@ def main(argv: list[str] | None = None) -> None:
         action="append",
         default=[],
         metavar="NAME=CKPT",
-        help="resworld: a coupling ablation, e.g. 'prior only=runs/prior/resworld.safetensors'",
+        help="resworld: a variant trained as long as the main model, e.g. 'neither=runs/neither/resworld.safetensors'"
+        " ('neither' also gives the paired difference both - neither and its goal)",
     )
     parser.add_argument(
         "--grid", type=int, nargs=2, metavar=("H", "W"), help="evaluate at another grid of the same extent"

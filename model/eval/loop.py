@@ -74,7 +74,7 @@ def evaluate(
             maps, metrics = preset.evaluate_batch(model, variants, b, samples)
             for source, m in maps.items():
                 probs.setdefault(source, []).append(m)
-            gts.append(b["cost_gt"].numpy())
+            gts.append(b.get("cost_mask", b["cost_gt"]).numpy())  # style_free: its binary masks, not the smoothed
             _append(plan, metrics)
             band = torch.from_numpy(style_band(samples, cfg))
             _append(style, style_metrics(style_maps(preset, model, b, samples), band))

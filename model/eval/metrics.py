@@ -1,6 +1,7 @@
 """The evaluation's metrics, as plain functions of arrays and scenes: cost maps against ground truth, resworld's
-waypoints against the scene geometry (wote's driving metrics are model.eval.driving), style ordering, and the
-goals they are held to."""
+waypoints against the scene geometry (box collisions by model.eval.driving's separating-axis test; wote's driving
+metrics are model.eval.driving), resworld's headline with bootstrap intervals, style ordering, and the goals they
+are held to."""
 
 from __future__ import annotations
 
@@ -9,13 +10,17 @@ import torch
 
 from model.config import PlanSConfig
 from model.contract import CHANNELS
+from model.eval.driving import agent_boxes, boxes_overlap, ego_boxes, kinematics
+from model.eval.stats import bootstrap, mean_interval
 from model.world import WorldSample
 from model.world.raster import agent_distance, cell_points, safety_margin
-from model.world.scene import collisions
+from model.world.scene import Scene
 
 STYLES = {"conservative": (0.0, 0.0), "neutral": (0.5, 0.5), "aggressive": (1.0, 1.0)}
 GOAL_AUROC, GOAL_ORDER, GOAL_DRIVABILITY = 0.95, 0.95, 0.05
 L2_TIMES = (1.0, 2.0, 3.0)
+NEITHER = "neither"  # resworld's variant without either interface, the like-for-like baseline of `both`
+GOAL_METRIC = "collision_3s"  # what `both` has to beat `neither` on
 
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -43,16 +48,54 @@ def map_metrics(probs: list[np.ndarray], gts: list[np.ndarray]) -> dict[str, dic
     return {name: {"auroc": auroc(p[:, k], g[:, k]), "iou": iou(p[:, k], g[:, k])} for k, name in enumerate(CHANNELS)}
 
 
-def horizon_metrics(samples: list[WorldSample], trajs: np.ndarray, dt: float) -> dict[str, np.ndarray]:
-    """Per scene: L2 to the expert at each L2_TIMES and collision within each horizon, for trajectories (N, T, 2)."""
+def box_collisions(scene: Scene, trajs: np.ndarray, previous: np.ndarray, dt: float) -> np.ndarray:
+    """(A, T) True where the ego's oriented box at pose t of trajectories (A, T, 2), at time (t+1) dt, overlaps an
+    agent's box there (agents move straight at their speed). The heading is the direction of travel from the pose
+    before (`previous` (2,), the ego dt before now, for the first pose), held while the ego stands still. Any
+    overlap counts, whoever moves into whom, as nuScenes' planning collision rate counts them."""
+    if not len(scene.boxes):
+        return np.zeros(trajs.shape[:2], dtype=bool)
+    heading = kinematics(trajs, previous, dt)["heading"][:, 1:]  # (A, T)
+    agents = agent_boxes(scene, dt * np.arange(1, trajs.shape[1] + 1))[None]  # (1, T, N, 5)
+    return boxes_overlap(ego_boxes(trajs, heading)[..., None, :], agents).any(axis=-1)
+
+
+def horizon_metrics(
+    samples: list[WorldSample], trajs: np.ndarray, previous: np.ndarray, dt: float
+) -> dict[str, np.ndarray]:
+    """Per scene: L2 to the expert at each L2_TIMES and a box collision within each horizon, for trajectories
+    (N, T, 2) and each scene's ego pose dt before now, `previous` (N, 2)."""
     expert = np.stack([s.expert for s in samples])
-    hit = np.stack([collisions(s.scene, t, dt) for s, t in zip(samples, trajs, strict=True)])  # (N, T)
+    hit = np.concatenate(
+        [box_collisions(s.scene, t[None], p, dt) for s, t, p in zip(samples, trajs, previous, strict=True)]
+    )  # (N, T)
     out = {}
     for sec in L2_TIMES:
         i = int(round(sec / dt)) - 1
         out[f"l2_{sec:g}s"] = np.linalg.norm(trajs[:, i] - expert[:, i], axis=-1)
         out[f"collision_{sec:g}s"] = hit[:, : i + 1].any(axis=1)
     return out
+
+
+def horizon_headline(per_scene: dict[str, dict[str, np.ndarray]], main: str, baseline: str) -> dict[str, dict]:
+    """selection -> metric -> {"value", "lo", "hi"}: every selection's mean over scenes with its 95% bootstrap
+    interval and, when `baseline` is among them, the row `main - baseline` of paired differences of the means
+    (the same resampled scenes for both, so the interval carries the pairing)."""
+    out = {name: {k: mean_interval(v) for k, v in m.items()} for name, m in per_scene.items()}
+    if baseline in per_scene:
+        a, b = per_scene[main], per_scene[baseline]
+        out[f"{main} - {baseline}"] = {k: bootstrap(lambda x, y: x.mean() - y.mean(), a[k], b[k]) for k in a}
+    return out
+
+
+def both_beats_neither(headline: dict[str, dict], main: str, baseline: str) -> dict:
+    """The goal that `main` has fewer collisions at 3 s than `baseline` trained as long: met when the paired 95%
+    interval of the difference lies wholly below 0 (recorded unmet, value None, without a `baseline` variant)."""
+    target = f"{main} - {baseline} < 0, interval below 0"
+    diff = headline.get(f"{main} - {baseline}", {}).get(GOAL_METRIC)
+    if diff is None:
+        return {"value": None, "target": f"{target} (no `{baseline}` variant evaluated)", "met": False}
+    return {"value": diff["value"], "interval": [diff["lo"], diff["hi"]], "target": target, "met": diff["hi"] < 0}
 
 
 def style_band(samples: list[WorldSample], cfg: PlanSConfig) -> np.ndarray:

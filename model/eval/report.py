@@ -65,14 +65,16 @@ def _interval(g: dict) -> str:
 
 
 def headline_lines(report: dict) -> list[str]:
-    """The headline table: each selection at its default lambda, means with 95% bootstrap intervals over scenes."""
+    """The headline table: each selection (wote: at its default lambda), means with 95% bootstrap intervals over
+    scenes."""
     if "headline" not in report:
         return []
     rows = report["headline"]
     cols = list(dict.fromkeys(c for row in rows.values() for c in row))  # native has no comparison columns
     lam = {k: v["default_lambda"] for k, v in report.get("calibration", {}).items()}
     names = [f"{n} (lambda {lam[n]:g})" if n in lam else n for n in rows]
-    lines = ["", "### Headline: default lambda, mean [95% bootstrap interval over scenes]", ""]
+    title = "default lambda, mean" if lam else "mean"
+    lines = ["", f"### Headline: {title} [95% bootstrap interval over scenes]", ""]
     body = [[name, *(fmt(v[c]) if c in v else "-" for c in cols)] for name, v in zip(names, rows.values(), strict=True)]
     lines += _table(["selection", *cols], body)
     if lam:

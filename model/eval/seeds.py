@@ -27,7 +27,8 @@ def t_interval(values: list[float]) -> dict[str, float]:
 def seed_summary(reports: dict[str, dict], shipped: str, metrics: tuple[str, ...] = SEED_METRICS) -> dict:
     """Per run its headline figures (selection -> metric -> value [interval over scenes]); over runs the mean
     with its t interval. `shipped` names the run whose weights are the shipped ones."""
-    selections = list(next(iter(reports.values()))["headline"])
+    first = next(iter(reports.values()))["headline"]
+    selections = [s for s in first if all(s in r["headline"] for r in reports.values())]  # those every run has
     runs = {
         name: {
             "checkpoint": r.get("checkpoint", {}),

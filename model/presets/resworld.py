@@ -10,16 +10,19 @@ import torch
 from torch import nn
 
 from model.config import ResWorldConfig
+from model.eval.driving import previous_pose
 from model.eval.figures import most_crowded, save_figure, show_map
-from model.eval.metrics import horizon_metrics
-from model.graphs import RegressionCoupler, StyleGraph
+from model.eval.metrics import NEITHER, both_beats_neither, horizon_headline, horizon_metrics
+from model.graphs import Graph, RegressionCoupler, StyleGraph
 from model.losses import cost_loss, waypoint_loss
 from model.presets.base import Batch, PlanS, Preset, Shape, TrainDefaults
+from model.style import kinematic_style_score, style_dropout
 from model.world import PlanInputs, WorldSample
 from model.world.expert import ego_history
 from model.world.host import HostQueries
 
 MAIN = "both"  # the main model's name among the variants: both interfaces on
+HOST_PLAN = "host plan"
 
 
 class ResWorldPreset(Preset):
@@ -39,6 +42,14 @@ class ResWorldPreset(Preset):
     def plan_inputs(self) -> PlanInputs:
         return HostQueries(self.cfg)
 
+    def build_graphs(self) -> dict[str, Graph]:
+        """With `style_aux_weight` > 0 the style graph carries a linear head (GRU code -> kinematic style score)
+        that only the auxiliary loss reads: the graph's forward, so every exported graph, is unchanged."""
+        graphs = super().build_graphs()
+        if self.cfg.style_aux_weight > 0:
+            graphs["style"].aux_head = nn.Linear(self.cfg.style_dim, 2)
+        return graphs
+
     def example_batch(self, g: torch.Generator, batch: int, anchors: int | None) -> Batch:
         """`anchors` is not read: no resworld graph takes anchors."""
         cfg = self.cfg
@@ -48,13 +59,20 @@ class ResWorldPreset(Preset):
         }
 
     def losses(self, model: PlanS, batch: Batch) -> dict[str, torch.Tensor]:
-        """Cost BCE plus waypoint L2 of the coupler."""
-        style = self.training_style(model, batch["history"])
+        """Cost BCE plus waypoint L2 of the coupler (and, with `style_aux_weight`, the weighted squared error of the
+        aux head's style score against the history's kinematic score, on the code before style dropout)."""
+        cfg = self.cfg
+        code = model.graphs["style"](batch["history"])
+        style = style_dropout(code, cfg.neutral_style, cfg.p_drop, model.training)  # as training_style does
         out = model.graphs["coupler"](batch["bev"], batch["ego"], style, batch["queries"])
-        return {
-            "cost": cost_loss(out.cost_logits, batch["cost_gt"]),
-            "plan": waypoint_loss(out.waypoints, batch["expert"]),
-        }
+        losses = {"plan": waypoint_loss(out.waypoints, batch["expert"])}
+        if cfg.cost_loss_weight > 0:  # absent at 0: the planning-only ablation, as wote's
+            losses["cost"] = cfg.cost_loss_weight * cost_loss(out.cost_logits, batch["cost_gt"])
+        if cfg.style_aux_weight > 0:
+            target = kinematic_style_score(batch["history"], cfg.dt)
+            err = model.graphs["style"].aux_head(code) - target
+            losses["style_aux"] = cfg.style_aux_weight * (err * err).sum(dim=-1).mean()
+        return losses
 
     def eval_style(self, model: PlanS, samples: list[WorldSample], style: tuple[float, float]) -> torch.Tensor:
         """The GRU code of a history driven with the style, at each scene's speed."""
@@ -68,15 +86,26 @@ class ResWorldPreset(Preset):
     def evaluate_batch(
         self, model: PlanS, variants: dict[str, PlanS], batch: Batch, samples: list[WorldSample]
     ) -> tuple[dict, dict]:
-        """Cost map of the main model and horizon metrics of every model variant and of the host's own plan."""
+        """Cost map of the main model and per-scene horizon metrics of every model variant and of the host's own
+        plan (box collisions: the ego's heading at its first pose comes from its pose one step before now)."""
         metrics, maps = {}, {}
+        previous = np.stack([previous_pose(s.history) for s in samples])
         for name, m in ({MAIN: model} | variants).items():
             out = m.graphs["coupler"](batch["bev"], batch["ego"], m.graphs["style"](batch["history"]), batch["queries"])
-            metrics[name] = horizon_metrics(samples, out.waypoints.numpy(), m.cfg.dt)
+            metrics[name] = horizon_metrics(samples, out.waypoints.double().numpy(), previous, m.cfg.dt)
             if not maps:
                 maps["learned"] = out.cost_map.numpy()
-        metrics["host plan"] = horizon_metrics(samples, np.stack([s.reference for s in samples]), self.cfg.dt)
+        host = np.stack([s.reference for s in samples]).astype(np.float64)
+        metrics[HOST_PLAN] = horizon_metrics(samples, host, previous, self.cfg.dt)
         return maps, metrics
+
+    def summarize(self, report: dict, per_scene: dict) -> dict:
+        """The headline: every selection's means with 95% bootstrap intervals over the test scenes, and (with a
+        `neither` variant) the paired difference both - neither."""
+        return {"headline": horizon_headline(per_scene, MAIN, NEITHER)}
+
+    def goals(self, report: dict) -> dict[str, dict]:
+        return {"both_beats_neither_collision_3s": both_beats_neither(report["headline"], MAIN, NEITHER)}
 
     def figure(self, model: PlanS, variants: dict[str, PlanS], kept: dict, out: Path) -> None:
         figure_waypoints({MAIN: model} | variants, kept, out / "waypoints.png")

@@ -62,14 +62,16 @@ class WotePreset(Preset):
         }
 
     def losses(self, model: PlanS, batch: Batch) -> dict[str, torch.Tensor]:
-        """Cost BCE plus anchor CE over the fused scores, for the learned and the residual scorer."""
+        """Cost BCE (times cost_loss_weight; absent at 0, the planning-only ablation) plus anchor CE over the fused
+        scores, for the learned and the residual scorer."""
         style = self.training_style(model, batch["history"])
         inputs = batch | {"style": style, "lam": torch.ones(batch["bev"].shape[0])}
         target = nearest_anchor(batch["anchors"], batch["expert"])  # (B,)
-        losses = {}
+        weight, losses = model.cfg.cost_loss_weight, {}
         for source in TRAINED_SOURCES:
             out = call_graph(model.graphs[source], inputs)
-            losses[f"cost_{source}"] = cost_loss(out.cost_logits, batch["cost_gt"])
+            if weight > 0:
+                losses[f"cost_{source}"] = weight * cost_loss(out.cost_logits, batch["cost_gt"])
             losses[f"plan_{source}"] = anchor_loss(out.fused_scores, target)
         return losses
 

@@ -13,10 +13,11 @@ import torch
 from model.config import PlanSConfig
 from model.world.expert import ego_history, expert_trajectory, host_reference
 from model.world.host import HostEncoder
-from model.world.raster import cost_gt, future_occupancy, semantic_raster
+from model.world.raster import cost_gt, cost_masks, future_occupancy, semantic_raster
 from model.world.scene import SPEED_RANGE, Scene, sample_scene
 
 TRAIN_SPLIT, EVAL_SPLIT = 0, 1  # first entry of every scene's seed: training and held-out scenes never meet
+HOST_STREAM = 1  # last entry of the seed of the host's own errors (host_future=noisy), apart from the scene's
 
 # the host's own plans (B, T, 2) and the batch's generator -> the host's planning inputs by name
 PlanInputs = Callable[[torch.Tensor, torch.Generator], dict[str, torch.Tensor]]
@@ -61,7 +62,14 @@ class World:
         cfg = self.cfg
         samples = [sample_world(np.random.default_rng([*key, i]), cfg, self.history_len, style) for i in range(size)]
         semantic = torch.from_numpy(np.stack([semantic_raster(s.scene, cfg, *self.semantic_shape) for s in samples]))
-        occupancy = np.stack([future_occupancy(s.scene, cfg, cfg.grid_h, cfg.grid_w) for s in samples])
+        occupancy = np.stack(
+            [
+                future_occupancy(
+                    s.scene, cfg, cfg.grid_h, cfg.grid_w, cfg.host_future, np.random.default_rng([*key, i, HOST_STREAM])
+                )
+                for i, s in enumerate(samples)
+            ]
+        )
         g = torch.Generator().manual_seed(int(np.random.default_rng([*key, size]).integers(2**62)))
         as_t = lambda name: torch.from_numpy(np.stack([getattr(s, name) for s in samples])).float()  # noqa: E731
         out = {
@@ -72,4 +80,6 @@ class World:
             "cost_gt": torch.from_numpy(np.stack([cost_gt(s.scene, cfg) for s in samples])),
             "expert": as_t("expert"),
         }
+        if cfg.cost_target == "style_free":  # the soft target's binary masks: what the evaluation measures against
+            out["cost_mask"] = torch.from_numpy(np.stack([cost_masks(s.scene, cfg) for s in samples]))
         return out | self.plan_inputs(as_t("reference"), g), samples

@@ -15,6 +15,9 @@ STATIC_MARGIN = 0.5  # m around stationary obstacles
 CENTERLINE_HALF = 0.3  # m: half width of the painted route centreline (at least half a cell)
 MARGIN_BASE, MARGIN_PER_SPEED = 0.8, 0.15  # m, m per m/s
 MARGIN_STYLE_GAIN = 1.2  # conservative x1.6, neutral x1.0, aggressive x0.4
+NEUTRAL_STYLE = (0.5, 0.5)  # the style_free target's margin: x1.0 whatever the scene's style
+NOISY_VELOCITY_SD = 1.0  # m/s per axis: host_future=noisy misjudges each agent's velocity, so its error grows with t
+NOISY_MISS = 0.15  # share of moving agents host_future=noisy does not predict at all
 
 
 def cell_points(cfg: PlanSConfig, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -60,10 +63,40 @@ def semantic_raster(scene: Scene, cfg: PlanSConfig, h: int, w: int) -> np.ndarra
     return sem
 
 
-def future_occupancy(scene: Scene, cfg: PlanSConfig, h: int, w: int) -> np.ndarray:
-    """(len(OCCUPANCY_TIMES), h, w) float32: where moving agents will be, as a host world model predicts it."""
+def future_occupancy(
+    scene: Scene, cfg: PlanSConfig, h: int, w: int, mode: str = "oracle", rng: np.random.Generator | None = None
+) -> np.ndarray:
+    """(len(OCCUPANCY_TIMES), h, w) float32: where moving agents will be, as the host's world model predicts it.
+    `mode` (the config's host_future): "oracle" the true future; "lagged" the present boxes in every slot (a model
+    that does not extrapolate); "noisy" each agent displaced by t times a velocity error drawn from `rng`, and some
+    agents missed."""
     x, y = cell_points(cfg, h, w)
-    return np.stack([_inside(scene, (VEHICLE, PEDESTRIAN), x, y, t) for t in OCCUPANCY_TIMES]).astype(np.float32)
+    if mode == "oracle":
+        slots = [_inside(scene, (VEHICLE, PEDESTRIAN), x, y, t) for t in OCCUPANCY_TIMES]
+    elif mode == "lagged":
+        slots = [_inside(scene, (VEHICLE, PEDESTRIAN), x, y, 0.0)] * len(OCCUPANCY_TIMES)
+    elif mode == "noisy":
+        slots = _noisy_slots(scene, x, y, rng if rng is not None else np.random.default_rng(0))
+    else:
+        raise ValueError(f"host_future={mode!r}: expected one of oracle, noisy, lagged")
+    return np.stack(slots).astype(np.float32)
+
+
+def _noisy_slots(scene: Scene, x: np.ndarray, y: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
+    """The noisy host's occupancy slots: a fixed wrong velocity per agent (error t * dv), NOISY_MISS of them unseen."""
+    boxes = scene.boxes[np.isin(scene.boxes[:, 6], (VEHICLE, PEDESTRIAN))]
+    dv = rng.normal(0.0, NOISY_VELOCITY_SD, (len(boxes), 2))  # drawn before the misses: the draws' order is fixed
+    seen = rng.random(len(boxes)) >= NOISY_MISS
+    boxes, dv = boxes[seen], dv[seen]
+    slots = []
+    for t in OCCUPANCY_TIMES:
+        if not len(boxes):
+            slots.append(np.zeros(x.shape, dtype=bool))
+            continue
+        moved = boxes.copy()
+        moved[:, :2] += t * dv
+        slots.append((box_distance(moved, x, y, t, t) <= 0.0).any(axis=0))
+    return slots
 
 
 def agent_distance(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -75,8 +108,37 @@ def agent_distance(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def cost_gt(scene: Scene, cfg: PlanSConfig, style: np.ndarray | None = None) -> np.ndarray:
-    """Ground truth (4, H, W) float32 in {0, 1} for the scene's style (or `style`) at the config's grid."""
+    """The BCE target (4, H, W) float32 at the config's grid. cost_target "styled": the masks of cost_masks for the
+    scene's style (or `style`), in {0, 1}; "style_free" (the paper's): the masks with the neutral margin whatever
+    the style, Gaussian-smoothed by target_sigma_m metres, in [0, 1]."""
+    masks = cost_masks(scene, cfg, style)
+    if cfg.cost_target == "style_free":
+        return smooth_metric(masks, cfg.target_sigma_m, cfg.cell_x, cfg.cell_y)
+    return masks
+
+
+def smooth_metric(masks: np.ndarray, sigma_m: float, cell_x: float, cell_y: float) -> np.ndarray:
+    """Separable Gaussian smoothing of (K, H, W) with sigma_m metres on both axes (rows are x, columns y), radius
+    ceil(3 sigma) cells, the kernel normalised, edges replicated (a border cell keeps its value in flat regions)."""
+    out = masks.astype(np.float64)
+    for axis, cell in ((1, cell_x), (2, cell_y)):
+        sigma = sigma_m / cell
+        radius = max(1, int(np.ceil(3.0 * sigma)))
+        taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+        taps /= taps.sum()
+        pad = [(0, 0)] * 3
+        pad[axis] = (radius, radius)
+        padded, n = np.pad(out, pad, mode="edge"), out.shape[axis]
+        out = sum(wt * np.take(padded, np.arange(k, k + n), axis=axis) for k, wt in enumerate(taps))
+    return out.astype(np.float32)
+
+
+def cost_masks(scene: Scene, cfg: PlanSConfig, style: np.ndarray | None = None) -> np.ndarray:
+    """Binary masks (4, H, W) float32 in {0, 1}: the dynamic channel's margin is that of the scene's style (or
+    `style`), or the neutral one under cost_target "style_free"; what AUROC and IoU are measured against."""
     x, y = cell_points(cfg, cfg.grid_h, cfg.grid_w)
+    if cfg.cost_target == "style_free":
+        style = np.asarray(NEUTRAL_STYLE)
     margin = safety_margin(scene.speed, scene.style if style is None else style)
     dynamic = agent_distance(scene, x, y) <= margin
     statics = scene.boxes[scene.boxes[:, 6] == STATIC]

@@ -106,3 +106,10 @@ def test_seed_summary_is_the_mean_with_a_student_t_interval_by_hand():
     half = 12.706 * np.std([0.2, 0.4], ddof=1) / np.sqrt(2)  # t(0.975, 1 dof)
     assert s["value"] == pytest.approx(0.3) and s["lo"] == pytest.approx(0.3 - half) and s["runs"] == 2
     assert res["shipped"] == "seed 0" and set(res["runs"]) == {"seed 0", "seed 1"}
+
+
+def test_seed_summary_lists_only_the_selections_every_run_has():
+    row = {"l2_3s": {"value": 1.0, "lo": 1.0, "hi": 1.0}}
+    shipped = {"headline": {"both": row, "neither": row, "style aux": row}}  # a variant only the shipped run has
+    res = seed_summary({"seed 0": shipped, "seed 1": {"headline": {"neither": row, "both": row}}}, "seed 0", ("l2_3s",))
+    assert list(res["over_seeds"]) == ["both", "neither"]

@@ -3,8 +3,10 @@
 glibc serves an allocation of at least the mmap threshold (128 KiB at start) with its own mapping, unmapped on
 free. Its dynamic rule raises the threshold to the size of any mapped block that is freed (up to 32 MiB), so after
 the first large body every 1 MB request buffer comes from the heap, where a long-lived small block above it keeps
-the freed space from ever being trimmed: a server's RSS then creeps with the traffic (docs/serving.md, the soak).
-Setting the threshold once turns the dynamic rule off. No effect, and no error, where the C library is not glibc."""
+the freed space from being trimmed: a server's RSS creeps with the traffic (the soak, docs/bench.md). Setting the
+threshold once (PLANS_MALLOC_MMAP_THRESHOLD) turns the dynamic rule off: each large buffer is then a fresh mapping
+whose pages fault in, which costs about a quarter of the throughput here, so it is off by default.
+No effect, and no error, where the C library is not glibc."""
 
 from __future__ import annotations
 

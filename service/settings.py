@@ -70,11 +70,12 @@ class Settings(BaseSettings):
     decode_offload_bytes: int = Field(1 << 20, ge=0, description="bodies this large decode in a worker thread")
     decode_threads: int = Field(2, ge=1, le=64, description="large bodies decoded at once")
     malloc_mmap_threshold: int = Field(
-        128 << 10,
+        0,
         ge=0,
         le=32 << 20,
-        description="allocations this large get their own mapping, returned to the OS when freed "
-        "(glibc's M_MMAP_THRESHOLD, fixed); 0: glibc's dynamic default, under which RSS creeps with large bodies",
+        description="allocations this large get their own mapping, returned to the OS when freed (glibc's "
+        "M_MMAP_THRESHOLD, fixed; 131072 bounds RSS at about 25% of throughput: docs/bench.md); 0: glibc's dynamic "
+        "default",
     )
     max_anchors: int | None = Field(None, ge=1, description="largest A per request; unset: the graphs' exported range")
     max_history: int | None = Field(

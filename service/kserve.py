@@ -142,11 +142,14 @@ def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lea
     binary_default, timeout_s = _standard_parameters(parameters)
     model_params = {k: v for k, v in parameters.items() if k not in STANDARD}  # the model API refuses unknown ones
     outputs, placed = _outputs(header.get("outputs"), binary_default)
-    for name, where in placed.items():  # output regions are checked and leased now, before any inference
-        (shm or Lease(None)).reserve(
-            f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset, where.byte_size
-        )
+    reserve_outputs(placed, shm or Lease(None))
     return InferRequest(header.get("id"), arrays, model_params, outputs, binary_default, placed, timeout_s)
+
+
+def reserve_outputs(placed: dict[str, ShmRange], lease: Lease) -> None:
+    """Check and lease each output region now, at parse, before any inference (HTTP and gRPC decoders alike)."""
+    for name, where in placed.items():
+        lease.reserve(f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset, where.byte_size)
 
 
 def _standard_parameters(parameters: dict[str, Any]) -> tuple[bool, float | None]:

@@ -80,8 +80,7 @@ def _request(request: Any, arrays: dict[str, np.ndarray], lease: Lease) -> kserv
         model_params["outputs"] = [o.strip() for o in model_params["outputs"].split(",") if o.strip()]
     requested = [{"name": o.name, "parameters": _parameters(o.parameters)} for o in request.outputs] or None
     outputs, placed = kserve._outputs(requested, True)
-    for name, where in placed.items():
-        lease.reserve(f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset, where.byte_size)
+    kserve.reserve_outputs(placed, lease)
     return kserve.InferRequest(request.id or None, arrays, model_params, outputs, True, placed, timeout_s)
 
 

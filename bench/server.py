@@ -104,8 +104,11 @@ class Server:
             self._log.close()
 
 
-def service(model_dir: Path, models: Sequence[str], log: Path, env: dict[str, str] | None = None) -> Server:
-    """This project's service (plans-serve) on a free port, settings through its `PLANS_*` environment."""
+def service(
+    model_dir: Path, models: Sequence[str], log: Path, env: dict[str, str] | None = None, workers: int | None = None
+) -> Server:
+    """This project's service (plans-serve) on a free port, settings through its `PLANS_*` environment;
+    `workers`: its `--workers` (None: plans-serve's own default)."""
     port = free_port()
     settings = {
         **SERVICE_DEFAULTS,
@@ -115,4 +118,5 @@ def service(model_dir: Path, models: Sequence[str], log: Path, env: dict[str, st
         **(env or {}),
     }  # gRPC on a free port too (bench.grpc_load.address)
     cmd = [sys.executable, "-m", "service.cli", "--host", HOST, "--port", str(port), "--log-level", "warning"]
+    cmd += [] if workers is None else ["--workers", str(workers)]
     return Server(cmd, port, "/v2/health/ready", log, settings)

@@ -48,22 +48,7 @@ MSGPACK_TYPE = {"Content-Type": codec.MSGPACK}
 def srv(tiny, tmp_path_factory):
     """One `plans-serve` process (`--workers 1`: the budgets are per process, and its RSS is the one measured)."""
     log = Path(tmp_path_factory.mktemp("hostile")) / "serve.log"
-    port = bench_server.free_port()
-    cmd = [
-        sys.executable,
-        "-m",
-        "service.cli",
-        "--host",
-        bench_server.HOST,
-        "--port",
-        str(port),
-        "--workers",
-        "1",
-        "--log-level",
-        "warning",
-    ]
-    env = {**bench_server.SERVICE_DEFAULTS, "PLANS_MODEL_DIR": str(tiny.model_dir), "PLANS_MODELS": "wote", **ENV}
-    with bench_server.Server(cmd, port, "/v2/health/ready", log, env) as server:
+    with bench_server.service(tiny.model_dir, ["wote"], log, ENV, workers=1) as server:
         yield server
 
 

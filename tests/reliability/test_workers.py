@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import signal
-import sys
 import time
 from multiprocessing import shared_memory
 
@@ -62,27 +61,12 @@ def wote_requests(url: str) -> float:
 
 
 def test_two_workers_share_regions_metrics_and_stats_and_drain_to_0(tiny, tmp_path):
-    port = bench_server.free_port()
-    cmd = [
-        sys.executable,
-        "-m",
-        "service.cli",
-        "--host",
-        bench_server.HOST,
-        "--port",
-        str(port),
-        "--workers",
-        str(WORKERS),
-        "--log-level",
-        "warning",
-    ]
-    env = bench_server.SERVICE_DEFAULTS | ENV | {"PLANS_MODEL_DIR": str(tiny.model_dir)}
     inputs = make_inputs(tiny.configs["wote"], batch=1, seed=70)
     want = torch_reference(tiny.models["wote"], "learned", dict(inputs, lam=np.ones(1, np.float32)))["fused_scores"]
     memory = shared_memory.SharedMemory(unique("workers"), create=True, size=1 << 20)
     log = tmp_path / "serve.log"
     try:
-        with bench_server.Server(cmd, port, "/v2/health/ready", log, env) as srv:
+        with bench_server.service(tiny.model_dir, ["wote"], log, ENV, workers=WORKERS) as srv:
             deadline = time.monotonic() + 120
             while workers_listening(srv) < WORKERS:
                 assert time.monotonic() < deadline, log.read_text()[-2000:]
@@ -108,7 +92,7 @@ def test_two_workers_share_regions_metrics_and_stats_and_drain_to_0(tiny, tmp_pa
             assert r.status_code == 200, r.text
             gone = [fresh_post(url, body) for _ in range(8)]
             assert all(g.status_code == 400 and "no shared-memory region" in g.json()["error"] for g in gone)
-            uploads = [Upload(port, msgpack_body(inputs)) for _ in range(4)]  # on either worker
+            uploads = [Upload(srv.port, msgpack_body(inputs)) for _ in range(4)]  # on either worker
             for u in uploads:
                 u.send(len(u.head) + 100)
             time.sleep(0.3)

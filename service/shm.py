@@ -96,10 +96,15 @@ class Registry:
         self.entries, self.seen = self._read(), generation
         for name, region in list(self.regions.items()):
             if self.entries.get(name, {}).get("id") != region.rid:
-                del self.regions[name]
-                region.retired = True
-                if region.leases == 0:
-                    region.close()
+                self._retire(name)
+
+    def _retire(self, name: str) -> None:
+        """Drop this worker's copy of region `name`: its descriptors close now, or when its last lease goes."""
+        region = self.regions.pop(name, None)
+        if region is not None:
+            region.retired = True
+            if region.leases == 0:
+                region.close()
 
     def _lock_file(self, rid: str) -> Path:
         return self.dir / f"region-{rid}.lock"
@@ -128,6 +133,7 @@ class Registry:
             raise bad_request(f"read_only: expected true or false, got {read_only!r}")
         self.policy.check_key(body["key"])  # a refused key touches no file, ours included
         with self.mutex:
+            self._sync()  # retire the regions other workers unregistered: each holds two descriptors
             with self._locked() as entries:
                 if name in entries:
                     raise bad_request(f"name: region {name!r} is already registered; unregister it first")
@@ -135,9 +141,14 @@ class Registry:
                     raise bad_request(f"name: {MAX_REGIONS} regions are registered already; unregister some first")
                 rid = secrets.token_hex(8)
                 fd, writable = self.policy.open(body["key"], offset, size, read_only)
-                lock_fd = os.open(self._lock_file(rid), os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
+                try:
+                    lock_fd = os.open(self._lock_file(rid), os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
+                except OSError:
+                    os.close(fd)
+                    raise
                 region = Region(name, body["key"], offset, size, writable, rid, fd, lock_fd)
                 entries[name] = region.entry()
+            self._retire(name)  # a stale copy (unregistered elsewhere since the sync above) is closed, not overwritten
             self.regions[name] = region
 
     def unregister(self, name: str | None) -> None:

@@ -35,7 +35,7 @@ def create_app(settings: Settings) -> FastAPI:
         runtime = app.state.runtime
         try:
             await runtime.start()
-            grpc_server = await grpc_serving.start(runtime, app.state.drain)  # None when PLANS_GRPC_PORT=0
+            grpc_server = await grpc_serving.start(runtime, app.state.drain, app.state.budget)  # None: no gRPC port
         except Exception as exc:  # a missing, truncated or altered graph: say so in one line, then fail startup
             log.error("startup refused: %s", exc)
             logging.getLogger("uvicorn.error").addFilter(_AfterRefusal())
@@ -60,6 +60,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.add_middleware(FastPath, runtime=app.state.runtime, routes=LEAN_ROUTES)
     app.add_middleware(DrainGate, drain=app.state.drain)
     budget = Budget(settings.max_connections, settings.max_inflight_bytes)  # added last: outermost, before any body
+    app.state.budget = budget  # gRPC's ModelInfer is admitted against the same one
     app.add_middleware(
         Admission,
         budget=budget,

@@ -4,8 +4,11 @@ Every RPC goes through the same runtime the HTTP routes use (engines, batcher, m
 token, limits), and an ApiError leaves as the gRPC code of its status with the same message. ModelInfer reads
 and writes its tensors as raw bytes without protobuf's copies (`wire.py`); the other RPCs use plain messages.
 
-ModelInfer is one request as `Runtime.serving` sees it, as over HTTP: its shared-memory lease (`Hold`) lasts while
-a batch still runs its job, output regions are checked and leased when it is parsed, and a call that its client
+ModelInfer is admitted as HTTP requests are, against the same budget of requests and bytes in flight
+(`admission.py`), before its message is read. A message of PLANS_DECODE_OFFLOAD_BYTES or more is split (within
+the bounds of `wire.py`) and decoded in the decode pool, off the event loop; a full model queue is refused before
+the decoding. It is one request as `Runtime.serving` sees it, as over HTTP: its shared-memory lease (`Hold`) lasts
+while a batch still runs its job, output regions are checked and leased when it is parsed, and a call that its client
 cancels or lets pass its deadline (gRPC cancels the handler then) is counted as 499 and logged in one line. The
 shared-memory RPCs need `PLANS_SHM_TOKEN` when it is set, in the `plans-shm-token` metadata (HTTP's
 `Plans-Shm-Token` header; gRPC metadata keys are lower case).
@@ -25,9 +28,11 @@ from typing import Any
 import grpc
 
 from service import kserve
+from service.admission import Budget
 from service.drain import Drain
-from service.errors import ApiError, Disconnected, bad_request
+from service.errors import ApiError, Disconnected, bad_request, overloaded
 from service.grpc import codec
+from service.grpc.admission import Intake
 from service.grpc.messages import SERVICE, message, rpc_types
 from service.grpc.status import code_for
 from service.grpc.wire import split_request
@@ -78,8 +83,10 @@ def guarded(authorized: bool, shm: bool = False) -> Callable[[Handler], Handler]
 class Servicer:
     """The RPCs of the Open Inference Protocol that plans serves, and Triton's system shared-memory ones."""
 
-    def __init__(self, runtime: Runtime, drain: Drain) -> None:
+    def __init__(self, runtime: Runtime, drain: Drain, budget: Budget) -> None:
         self.runtime, self.drain = runtime, drain
+        s = runtime.settings
+        self.intake = Intake(budget, s.max_body_bytes, s.body_timeout_s)  # HTTP's budget: one admission for both
         self.stopping = False  # set on shutdown: calls cancelled from then on are not the clients' doing
 
     def check_token(self, context: grpc.aio.ServicerContext) -> None:
@@ -141,22 +148,35 @@ class Servicer:
 
     # -- inference -----------------------------------------------------------------------------------
     @guarded(authorized=True)
-    async def ModelInfer(self, body: bytes, context: grpc.aio.ServicerContext) -> bytes:
-        """The V2 HTTP infer path with a gRPC decoder and encoder. At the call's deadline, or when its client
-        cancels it, gRPC cancels this handler: the job leaves the queue (a running batch keeps the lease)."""
-        request, raws = split_request(body)
-        with self.runtime.serving(request.model_name) as (outcome, hold):
-            try:
-                return await self._infer(request, raws, outcome, hold)
-            except asyncio.CancelledError:
-                if self.stopping:
-                    raise
-                raise Disconnected(len(body), _why_cancelled(context.time_remaining())) from None
+    async def ModelInfer(self, messages: object, context: grpc.aio.ServicerContext) -> bytes:
+        """The V2 HTTP infer path with a gRPC decoder and encoder, admitted before its message is read (served
+        stream-unary for that). At the call's deadline, or when its client cancels it, gRPC cancels this handler:
+        the job leaves the queue (a running batch keeps the lease)."""
 
-    async def _infer(self, request: Any, raws: list[memoryview], outcome: Outcome, hold: Hold) -> bytes:
+        async def read() -> bytes:
+            message = await context.read()
+            if message is grpc.aio.EOF:
+                raise bad_request("body: the call carried no ModelInferRequest")
+            return message
+
+        async with self.intake.message(read) as body:
+            request, raws = await self.runtime.decoder.run(len(body), split_request, body)
+            with self.runtime.serving(request.model_name) as (outcome, hold):
+                try:
+                    return await self._infer(len(body), request, raws, outcome, hold)
+                except asyncio.CancelledError:
+                    if self.stopping:
+                        raise
+                    raise Disconnected(len(body), _why_cancelled(context.time_remaining())) from None
+
+    async def _infer(self, nbytes: int, request: Any, raws: list[memoryview], outcome: Outcome, hold: Hold) -> bytes:
         model, runtime = request.model_name, self.runtime
         served = runtime.served(model)
-        parsed = codec.decode(request, raws, runtime.settings.max_body_bytes, hold.lease)  # output regions leased
+        if runtime.queue_full(model):  # before the decoding, as HTTP's admission asks before the body is read
+            n = runtime.settings.queue_limit
+            raise overloaded(f"model: the {model} queue is full (queue_limit={n}, PLANS_QUEUE_LIMIT); retry shortly")
+        limit = runtime.settings.max_body_bytes
+        parsed = await runtime.decoder.run(nbytes, codec.decode, request, raws, limit, hold.lease)  # outputs leased
         parameters = dict(parsed.parameters)
         if parsed.outputs is not None:
             parameters["outputs"] = list(parsed.outputs)
@@ -200,7 +220,7 @@ def _metadata(context: grpc.aio.ServicerContext, key: str) -> str:
     return dict(context.invocation_metadata() or ()).get(key, "")
 
 
-RAW_METHODS = ("ModelInfer",)  # bytes in, bytes out: wire.py does the (de)serializing
+RAW_METHODS = ("ModelInfer",)  # bytes in, bytes out: wire.py does the (de)serializing; stream-unary (admission.py)
 METHODS = (
     "ServerLive",
     "ServerReady",
@@ -224,7 +244,8 @@ def handlers(servicer: Servicer) -> grpc.GenericRpcHandler:
             if name in RAW_METHODS
             else {"request_deserializer": request.FromString, "response_serializer": response.SerializeToString}
         )
-        table[name] = grpc.unary_unary_rpc_method_handler(getattr(servicer, name), **coder)
+        kind = grpc.stream_unary_rpc_method_handler if name in RAW_METHODS else grpc.unary_unary_rpc_method_handler
+        table[name] = kind(getattr(servicer, name), **coder)
     return grpc.method_handlers_generic_handler(SERVICE, table)
 
 
@@ -232,16 +253,18 @@ def address(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
-async def start(runtime: Runtime, drain: Drain) -> grpc.aio.Server | None:
-    """Serve gRPC on grpc_host:grpc_port on the running loop (None when grpc_port is 0); a port taken fails startup."""
+async def start(runtime: Runtime, drain: Drain, budget: Budget | None = None) -> grpc.aio.Server | None:
+    """Serve gRPC on grpc_host:grpc_port on the running loop (None when grpc_port is 0); a port taken fails startup.
+    `budget`: the HTTP admission's, shared (None: one of gRPC's own from the settings)."""
     s = runtime.settings
     if s.grpc_port == 0:
         return None
     # gRPC's SO_REUSEPORT stays on: `plans-serve --workers N` puts N servers on the port, and the kernel spreads calls
-    limit = s.max_body_bytes
+    limit = s.max_body_bytes  # a message past it is RESOURCE_EXHAUSTED from gRPC itself, as HTTP's 413
     options = [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit)]
     server = grpc.aio.server(options=options)
-    servicer = SERVICERS[server] = Servicer(runtime, drain)
+    budget = budget or Budget(s.max_connections, s.max_inflight_bytes)
+    servicer = SERVICERS[server] = Servicer(runtime, drain, budget)
     server.add_generic_rpc_handlers((handlers(servicer),))
     where = address(s.grpc_host, s.grpc_port)
     try:

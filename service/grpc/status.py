@@ -9,6 +9,7 @@ CODES = {
     401: grpc.StatusCode.UNAUTHENTICATED,
     403: grpc.StatusCode.PERMISSION_DENIED,  # a shared-memory key or object that may not be registered
     404: grpc.StatusCode.NOT_FOUND,
+    408: grpc.StatusCode.DEADLINE_EXCEEDED,  # a message that did not arrive within PLANS_BODY_TIMEOUT_S
     409: grpc.StatusCode.FAILED_PRECONDITION,  # a shared-memory region still in use
     413: grpc.StatusCode.RESOURCE_EXHAUSTED,
     415: grpc.StatusCode.INVALID_ARGUMENT,

@@ -45,7 +45,7 @@ def split_or_none(message: bytes):
     try:
         return wire.split_request(message)
     except ApiError as exc:
-        assert exc.status == 400 and exc.message.startswith("body"), exc.message
+        assert exc.status in (400, 413) and exc.message.startswith(("body", "inputs")), exc.message  # wire.py's bounds
         return None
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -34,6 +35,15 @@ class PlanSConfig:
     ego_scale: tuple[float, float, float] = (10.0, 0.5, 2.0)  # typical |e|, so MLP inputs are O(1)
     decoder_hidden: int = 32  # width of the light conv head
     rule_sigma: float = 1.0  # Gaussian smoothing of rule masks, in cost-grid cells
+    # the rule cost's configuration space (model.rule); margins and sigma chosen by model.eval.rule_fit on training
+    # scenes. Only wote has a rule source; the fields live here because the residual scorer shares model.rule.
+    rule_half_length: float = 2.3  # ego half length, m (the world's EGO_HALF): dilation along x
+    rule_half_width: float = 0.95  # ego half width, m: dilation along y, plus each channel's margin
+    rule_margin_dynamic: float = 0.5  # lateral clearance kept from moving agents, m
+    rule_margin_offroad: float = 0.0  # lateral clearance kept from the road's edge, m
+    rule_margin_static: float = 0.5  # lateral clearance kept from static obstacles, m
+    rule_lane_half_width: float = 1.75  # drivability corridor: within this of the route centreline, m
+    rule_cell_m: float = 0.25  # the rule dilates on a grid of cells of about this size, then averages to the grid
     weight_decay: float = 1e-4  # AdamW, as in the paper
     # ablation switches (issue 16); the defaults are the shipped behaviour, so older checkpoints load unchanged
     cost_target: str = "styled"  # BCE target: "styled" (margin of the scene's style) or "style_free" (paper's)
@@ -45,6 +55,7 @@ class PlanSConfig:
 
     def __post_init__(self) -> None:
         check_ablations(self)
+        check_rule(self)
 
     @property
     def name(self) -> str:
@@ -57,6 +68,17 @@ class PlanSConfig:
     @property
     def cell_y(self) -> float:
         return (self.y_max - self.y_min) / self.grid_w
+
+    @property
+    def rule_factor(self) -> tuple[int, int]:
+        """Fine rule cells per cost-grid cell along rows and columns (at least 1)."""
+        return max(1, round(self.cell_x / self.rule_cell_m)), max(1, round(self.cell_y / self.rule_cell_m))
+
+    @property
+    def rule_cell(self) -> tuple[float, float]:
+        """Size (m) of the rule's fine cells along x and y."""
+        fh, fw = self.rule_factor
+        return self.cell_x / fh, self.cell_y / fw
 
     @property
     def neutral_style(self) -> torch.Tensor:
@@ -141,6 +163,26 @@ def check_ablations(cfg: PlanSConfig) -> None:
         number = isinstance(value, int | float) and not isinstance(value, bool)
         if not number or value < 0 or (positive and value == 0):
             raise ValueError(f"{name}={value!r}: expected a number {'> 0' if positive else '>= 0'}")
+
+
+RULE_LENGTHS = (
+    "rule_half_length",
+    "rule_half_width",
+    "rule_margin_dynamic",
+    "rule_margin_offroad",
+    "rule_margin_static",
+    "rule_lane_half_width",
+    "rule_sigma",
+)
+
+
+def check_rule(cfg: PlanSConfig) -> None:
+    """Refuse a negative rule length or sigma, or a fine cell that is not positive, naming the field."""
+    for name in (*RULE_LENGTHS, "rule_cell_m"):
+        value = getattr(cfg, name)
+        number = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        if not number or value < 0 or (name == "rule_cell_m" and value == 0):
+            raise ValueError(f"{name}={value!r}: expected a finite number {'> 0' if name == 'rule_cell_m' else '>= 0'}")
 
 
 PRESETS: dict[str, type[PlanSConfig]] = {"wote": WoteConfig, "resworld": ResWorldConfig}

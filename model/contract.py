@@ -88,8 +88,17 @@ def dim_ranges_from_meta(metadata: dict[str, str]) -> dict[str, tuple[int, int]]
     return DIM_RANGES | {name: (int(lo), int(hi)) for name, (lo, hi) in stored.items()}
 
 
-def default_lambda_from_meta(metadata: dict[str, str], source: str) -> float:
-    """The fusion weight a graph's preset serves for `source` when a request names none: the calibrated one its
-    metadata records, else the contract's default."""
+IDENTITY_CALIBRATION = {"scale": 1.0, "offset": 0.0, "default_lambda": DEFAULT_LAMBDA}  # a graph without one
+
+
+def calibration_from_meta(metadata: dict[str, str], source: str) -> dict[str, float]:
+    """`source`'s calibration {scale, offset, default_lambda} as a graph's metadata records it; the identity and the
+    contract's lambda for a graph (or a field) that records none, which is what such a graph computes with."""
     stored = json.loads(metadata.get(META_CALIBRATION, "{}")).get(source, {})
-    return float(stored.get("default_lambda", DEFAULT_LAMBDA))
+    return {name: float(stored.get(name, default)) for name, default in IDENTITY_CALIBRATION.items()}
+
+
+def default_lambda_from_meta(metadata: dict[str, str], source: str) -> float:
+    """The fusion weight a graph's preset serves for `source` when a request names none: the validated one its
+    metadata records, else the contract's default."""
+    return calibration_from_meta(metadata, source)["default_lambda"]

@@ -20,7 +20,8 @@ from model.contract import INPUT_NAMES, PARAMETERS
 from service import codec
 from service.errors import ApiError
 
-PARAMETER_NAMES = {"lam": "lambda"} | {p: p for p in PARAMETERS}  # keyword -> wire name (`lambda` is a keyword)
+# keyword -> wire name: `lambda` is a Python keyword, so `lam=` spells it; `**{"lambda": ..}` (load_request) works too
+PARAMETER_NAMES = {"lam": "lambda"} | {p: p for p in PARAMETERS}
 INPUTS = tuple(n for n in INPUT_NAMES if n != "lam")  # lam travels as the `lambda` parameter
 INPUT_DTYPES = {n: np.dtype(np.uint8 if n == "semantic" else np.float32) for n in INPUTS}  # the contract's
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -64,16 +65,19 @@ def wire_array(name: str, value: Any) -> np.ndarray:
 
 
 def request_body(kwargs: dict[str, Any]) -> bytes:
-    """Keyword arrays and parameters (`lam`, `cost_source`, `outputs`, `output_dtype`) -> a msgpack body.
+    """Keyword arrays and parameters (`lam` or `lambda`, `cost_source`, `outputs`, `output_dtype`) -> a msgpack body.
 
-    A keyword that is neither an input nor a parameter is refused here, before anything is sent.
+    A keyword that is neither an input nor a parameter, or lambda given twice, is refused here, before anything
+    is sent.
     """
     unknown = sorted(set(kwargs) - set(INPUTS) - set(PARAMETER_NAMES))
     if unknown:
         raise TypeError(
             f"predict() got an unknown argument {unknown[0]!r}; inputs: {', '.join(INPUTS)}; "
-            f"parameters: {', '.join(k for k in PARAMETER_NAMES if k != 'lambda')}"
+            f"parameters: lam (or lambda), {', '.join(p for p in PARAMETERS if p != 'lambda')}"
         )
+    if "lam" in kwargs and "lambda" in kwargs:
+        raise TypeError("predict() got both lam and lambda: they are the same parameter; give one")
     params = {
         PARAMETER_NAMES[k]: (list(v) if k == "outputs" else v)
         for k, v in kwargs.items()
@@ -88,8 +92,9 @@ def request_body(kwargs: dict[str, Any]) -> bytes:
 
 
 def load_request(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """A v1 request file (msgpack or JSON, e.g. from `plans example`) -> (arrays, parameters) as `predict`'s
-    keywords: `client.predict(model, **arrays, **parameters)`. ValueError naming the file if it is no request."""
+    """A v1 request file (msgpack or JSON, e.g. from `plans example`) -> (arrays, parameters), the parameters under
+    their wire names (`lambda`), so that both `client.predict(model, **arrays, **parameters)` and tritonclient's
+    `infer(..., parameters=parameters)` take them. ValueError naming the file if it is no request."""
     body = Path(path).read_bytes()
     fmt = codec.JSON if body.lstrip()[:1] == b"{" else codec.MSGPACK  # a msgpack map never starts with '{'
     try:
@@ -99,8 +104,7 @@ def load_request(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any
         raise ValueError(f"{path}: {exc.message}") from None
     if parameters is not None and not isinstance(parameters, dict):
         raise ValueError(f"{path}: parameters: expected a map, got {type(parameters).__name__}")
-    keyword = {wire: kw for kw, wire in PARAMETER_NAMES.items() if kw != wire}  # `lambda` -> `lam`
-    return arrays, {keyword.get(name, name): value for name, value in (parameters or {}).items()}
+    return arrays, dict(parameters or {})
 
 
 def read_response(response: httpx.Response) -> dict[str, np.ndarray]:
@@ -144,7 +148,8 @@ class Client(_Base):
         self.http = httpx.Client(timeout=timeout)
 
     def predict(self, model: str, **kwargs: Any) -> dict[str, np.ndarray]:
-        """Arrays by input name plus parameters (lam=, cost_source=, outputs=, output_dtype=) -> outputs."""
+        """Arrays by input name plus parameters (lam= or **{"lambda": ..}, cost_source=, outputs=, output_dtype=)
+        -> outputs."""
         return read_response(self.post(self._path(model), content=request_body(kwargs), headers=self.headers))
 
     def post(self, url: str, **kwargs: Any) -> httpx.Response:

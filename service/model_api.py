@@ -25,7 +25,7 @@ from model.contract import (
     PARAMETERS,
     SOURCE_GRAPHS,
     STYLE_GRAPH,
-    default_lambda_from_meta,
+    calibration_from_meta,
     dim_ranges_from_meta,
 )
 from model.manifest import MANIFEST, verify
@@ -106,7 +106,7 @@ class ModelAPI:
         self.engines: dict[str, Engine] = {}
         self.executor = Executor(name, self.engines)
         self.dim_limits: Limits = {}  # set by setup, from the graphs it loads
-        self.default_lambda: dict[str, float] = {}  # per cost source, from the graphs' calibration metadata
+        self.calibration: dict[str, dict[str, float]] = {}  # fusing cost source -> its graph's cost_calibration
 
     # -- setup ---------------------------------------------------------------------------------------
     def check_files(self, quiet: bool = False) -> None:
@@ -143,10 +143,11 @@ class ModelAPI:
                 warmup=s.warmup,
             )
         self.dim_limits = dim_limits(self.engines, s)
-        if s.validated_lambda:  # opt-in: the contract's default stays 1.0
-            self.default_lambda = {
-                src: default_lambda_from_meta(self.engines[g].metadata, src) for src, g in self.sources.items()
-            }
+        self.calibration = {  # published as model metadata; its default_lambda serves a request that names none
+            src: calibration_from_meta(self.engines[g].metadata, src)
+            for src, g in self.sources.items()
+            if "lam" in self.engines[g].inputs  # a source without reward fusion (resworld) has no calibration
+        }
         log.info("%s: graphs %s on %s", self.name, ", ".join(self.engines), self.provider)
 
     @property
@@ -178,7 +179,7 @@ class ModelAPI:
         if not isinstance(source, str) or source not in self.sources:
             raise bad_request(f"parameters.cost_source: {self.name} serves {', '.join(self.sources)}, got {source!r}")
         engine = self.engines[self.sources[source]]
-        lam = parameters.get("lambda", self.default_lambda.get(source, DEFAULT_LAMBDA))
+        lam = parameters.get("lambda", self.calibration.get(source, {}).get("default_lambda", DEFAULT_LAMBDA))
         if "lambda" in parameters and "lam" not in engine.inputs:
             raise bad_request(f"parameters.lambda: {self.name} has no reward fusion to weight")
         # exact for big ints, False for NaN

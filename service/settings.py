@@ -81,11 +81,6 @@ class Settings(BaseSettings):
     max_history: int | None = Field(
         None, ge=2, description="largest history length L; unset: the graphs' exported range"
     )
-    validated_lambda: bool = Field(
-        False,
-        description="a request that names no lambda gets its cost source's "
-        "lambda validated with the weights; off: the contract's 1.0",
-    )
     api_token: SecretStr | None = Field(None, description="bearer token required on inference routes when set")
     stats_window_s: float = Field(60.0, gt=0.0, description="sliding window of /v1/stats")
     shared_memory: bool = Field(

@@ -39,15 +39,17 @@ async def ready(runtime: RuntimeDep) -> Response:
 
 @infer_router.get("/v2/models/{model}", responses=errors(401, 404, 503))
 async def model_metadata(model: str, runtime: RuntimeDep) -> dict[str, object]:
-    """Every input any cost source takes (lambda is a parameter) and every output."""
+    """Every input any cost source takes (lambda is a parameter) and every output; `parameters` names the cost
+    sources, the preset's config and (a preset that fuses rewards) each source's `cost_calibration`."""
     api = runtime.served(model).api
+    calibration = {"cost_calibration": api.calibration} if api.calibration else {}
     return {
         "name": model,
         "versions": ["1"],
         "platform": "onnxruntime_onnx",
         "inputs": [kserve.tensor_metadata(s) for s in api.input_specs().values()],
         "outputs": [kserve.tensor_metadata(s) for s in api.output_specs().values()],
-        "parameters": {"cost_source": list(api.sources), "config": api.config},
+        "parameters": {"cost_source": list(api.sources), "config": api.config, **calibration},
     }
 
 

@@ -100,22 +100,11 @@ def test_exported_rule_graph_computes_with_the_calibration_and_records_its_lambd
     assert default_lambda_from_meta(meta, "rule") == FITTED["rule"].default_lambda
 
 
-def test_service_serves_each_sources_calibrated_lambda_when_asked_and_the_contracts_otherwise(exported):
+def test_service_serves_each_sources_calibrated_lambda_unless_the_request_names_one(exported):
     _, out = exported
-    for validated in (True, False):
-        api = ModelAPI(
-            "wote",
-            Settings(
-                model_dir=out,
-                providers=["CPUExecutionProvider"],
-                threads=1,
-                grpc_port=0,
-                warmup=False,
-                validated_lambda=validated,
-            ),
-        )
-        api.setup()
-        for source, cal in FITTED.items():
-            want = cal.default_lambda if validated else 1.0
-            assert api.parse_parameters({"cost_source": source}).lam == want
-            assert api.parse_parameters({"cost_source": source, "lambda": 3.0}).lam == 3.0
+    settings = Settings(model_dir=out, providers=["CPUExecutionProvider"], threads=1, grpc_port=0, warmup=False)
+    api = ModelAPI("wote", settings)
+    api.setup()
+    for source, cal in FITTED.items():
+        assert api.parse_parameters({"cost_source": source}).lam == cal.default_lambda
+        assert api.parse_parameters({"cost_source": source, "lambda": 3.0}).lam == 3.0

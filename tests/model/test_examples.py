@@ -107,7 +107,7 @@ def run_onnxruntime(tmp_path: Path, checkpoint: Path, arrays: dict[str, np.ndarr
 
 def test_committed_example_gives_spread_scores_and_a_clear_best_anchor_in_onnxruntime(tmp_path, recorded):
     arrays, parameters = load_request(EXAMPLE)
-    out = run_onnxruntime(tmp_path, ROOT / recorded["checkpoint"], arrays, parameters["lam"])
+    out = run_onnxruntime(tmp_path, ROOT / recorded["checkpoint"], arrays, parameters["lambda"])
     fused = out["fused_scores"][0]
     assert fused.std() > 1.0 and np.ptp(fused) > 5.0  # not the clamp's flat -6.9 of a random BEV
     top = np.sort(fused)[::-1]

@@ -294,10 +294,25 @@ def decode_tensor(field: str, tensor: object, max_bytes: int, shm: Lease | None 
     return array_from_buffer(field, dtype, shape, nbytes, tensor_buffer(field, tensor, nbytes, shm))
 
 
+def known_inputs(names: list[object]) -> None:
+    """Every input name one of the contract's, and none given twice: checked before any shared-memory region is
+    read, so that a request naming inputs no model takes costs nothing however large it says they are."""
+    seen: list[object] = []
+    for name in names:
+        if name not in INPUT_NAMES:
+            raise bad_request(f"inputs.{name}: unknown input; the inputs are {', '.join(INPUT_NAMES)}")
+        if name in seen:
+            raise bad_request(f"inputs.{name}: given twice")
+        seen.append(name)
+
+
 def decode_inputs(inputs: object, max_bytes: int, shm: Lease | None = None) -> dict[str, np.ndarray]:
-    """The request's `inputs` map -> arrays by name (shared-memory inputs read through the request's lease)."""
+    """The request's `inputs` map -> arrays by name (shared-memory inputs read through the request's lease, once
+    every name is known to be an input)."""
     if not isinstance(inputs, dict) or not inputs:
         raise bad_request("inputs: expected a non-empty map of input name -> tensor")
+    if any(isinstance(t, dict) and "shm" in t for t in inputs.values()):
+        known_inputs(list(inputs))
     return {str(name): decode_tensor(f"inputs.{name}", tensor, max_bytes, shm) for name, tensor in inputs.items()}
 
 

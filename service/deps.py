@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import hmac
-from typing import Annotated
+import threading
+from collections.abc import Callable
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Request
 from fastapi.responses import JSONResponse
 from starlette.requests import ClientDisconnect
 
 from model.contract import COST_SOURCES, OUTPUT_DTYPES, WIRE_DTYPES
-from service import codec
+from service import codec, kserve
+from service.admission import DecodePool
 from service.errors import ApiError, Disconnected
 from service.runtime import Runtime
 from service.settings import Settings
-from service.shm import Lease
+from service.shm import Lease, ReadOffLoop
+
+T = TypeVar("T")
 
 
 async def get_runtime(request: Request) -> Runtime:  # async: FastAPI runs a sync dependency in a worker thread
@@ -92,7 +97,7 @@ async def read_body(request: Request, limit: int) -> bytearray:
     """The raw body in one buffer (no list of chunks to join: the body costs its size once), refused with 413 as
     soon as it is known to exceed `limit` bytes (before decoding)."""
     declared = request.headers.get("content-length")
-    size = int(declared) if declared is not None and declared.isdigit() else None
+    size = int(declared) if declared is not None and kserve.ascii_count(declared) else None
     if size is not None and size > limit:
         raise codec.body_too_large(size, limit)
     buf = bytearray()  # grown chunk by chunk: a large realloc is a remap, and nothing is zero-filled up front
@@ -104,6 +109,21 @@ async def read_body(request: Request, limit: int) -> bytearray:
     except ClientDisconnect:
         raise Disconnected(len(buf), "before its body was complete") from None
     return buf
+
+
+async def decode_off_loop(pool: DecodePool, nbytes: int, decode: Callable[..., T], *args: Any, lease: Lease) -> T:
+    """`pool.run(nbytes, decode, *args)`, except that a decode running inline on the event loop (a small body)
+    that reaches a large shared-memory read starts again in a worker thread: the copy out of the region (page
+    faults on a fresh buffer, 100 ms and more for 64 MiB on a busy host) never stalls the loop. Nothing was read
+    when it stops, and what it leased stays leased for the second run."""
+    lease.loop_thread = threading.get_ident()
+    try:
+        return await pool.run(nbytes, decode, *args)
+    except ReadOffLoop:
+        lease.read_bytes = 0  # the inline run's small reads are done again, and counted again
+        return await pool.run(max(nbytes, pool.threshold_bytes), decode, *args)
+    finally:
+        lease.loop_thread = None
 
 
 def decode_v1(body: bytes | bytearray, fmt: str, max_bytes: int, lease: Lease) -> tuple[dict, object]:

@@ -58,12 +58,19 @@ class ShmRange:
         )
 
 
+def ascii_count(text: str) -> bool:
+    """Whether a header value is a length `int` can read cheaply: 1 to 19 ASCII digits (`str.isdigit` alone takes
+    superscripts such as '\\xb2', which `int` refuses, and `int` refuses more than 4300 digits)."""
+    return 0 < len(text) < 20 and text.isascii() and text.isdigit()
+
+
 def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], memoryview]:
     """Split the JSON header from the binary tail."""
     if header_length is None:
         split = len(body)
-    elif not header_length.isdigit() or int(header_length) > len(body):
-        raise bad_request(f"{HEADER_LENGTH}: {header_length!r} is not a length within the {len(body)}-byte body")
+    elif not ascii_count(header_length) or int(header_length) > len(body):
+        given = header_length if len(header_length) <= 40 else header_length[:40] + "..."  # never echo a flood
+        raise bad_request(f"{HEADER_LENGTH}: {given!r} is not a length within the {len(body)}-byte body")
     else:
         split = int(header_length)
     try:
@@ -90,6 +97,8 @@ def _input(
     if not isinstance(params, dict):
         raise bad_request(f"{field}.parameters: expected an object")
     in_shm = "shared_memory_region" in params
+    if in_shm:
+        codec.known_inputs([name])  # before its region is read (gRPC decodes input by input)
     dtype, shape, nbytes = codec.checked_nbytes(
         field, V2_TO_NUMPY[datatype], spec.get("shape"), 1 << 62 if in_shm else max_bytes
     )
@@ -119,6 +128,10 @@ def _input(
     return name, codec.numbers_array(f"{field}.data", values, dtype).reshape(shape), offset
 
 
+def _dict(value: object) -> dict:
+    return value if isinstance(value, dict) else {}
+
+
 def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lease | None = None) -> InferRequest:
     """A V2 infer body (JSON header + binary tail) -> arrays and parameters, every size checked.
 
@@ -128,6 +141,8 @@ def parse_infer(body: bytes, header_length: str | None, max_bytes: int, shm: Lea
     inputs = header.get("inputs")
     if not isinstance(inputs, list) or not inputs:
         raise bad_request("inputs: expected a non-empty list")
+    if any(isinstance(s, dict) and "shared_memory_region" in _dict(s.get("parameters")) for s in inputs):
+        codec.known_inputs([s.get("name") for s in inputs if isinstance(s, dict)])  # before any region is read
     arrays, offset = {}, 0
     for i, spec in enumerate(inputs):
         name, array, offset = _input(i, spec, tail, offset, max_bytes, shm)

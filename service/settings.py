@@ -86,6 +86,12 @@ class Settings(BaseSettings):
     shared_memory: bool = Field(
         False, description="serve the V2 system shared-memory extension (regions under /dev/shm) to colocated clients"
     )
+    max_shm_read_bytes: int | None = Field(
+        None,
+        ge=1024,
+        description="bytes one request may read from shared-memory regions, all its inputs together (413 past it, "
+        "checked before a byte is read); unset: max_body_bytes",
+    )
     drain_timeout_s: float = Field(
         15.0, gt=0.0, le=3600.0, description="after SIGTERM: longest wait for admitted requests before exit"
     )

@@ -39,13 +39,22 @@ MAX_REGIONS = 256
 DISABLED = "shared memory is not enabled on this server (PLANS_SHARED_MEMORY=true turns it on)"
 GENERATION = struct.Struct("<Q")
 STATUS_FIELDS = ("name", "key", "offset", "byte_size")
+REGISTER_FIELDS = ("key", "offset", "byte_size", "read_only")  # anything else in a register body is a 400
 
 
 class Registry:
     """The regions of a server (every worker of it) by name, and those this worker has open."""
 
-    def __init__(self, policy: Policy | None = None, directory: Path | None = None) -> None:
+    def __init__(
+        self,
+        policy: Policy | None = None,
+        directory: Path | None = None,
+        max_read_bytes: int = 64 << 20,
+        offload_bytes: int = 1 << 20,
+    ) -> None:
         self.policy = policy or Policy()
+        self.max_read_bytes = max_read_bytes  # what one request may read from regions, all its inputs together
+        self.offload_bytes = offload_bytes  # a read this large is never done on the event loop (ReadOffLoop)
         self.own_dir = directory is None
         self.dir = Path(tempfile.mkdtemp(prefix="plans-shm-")) if directory is None else directory
         self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -65,7 +74,9 @@ class Registry:
     @classmethod
     def from_settings(cls, settings: Any) -> Registry:
         policy = Policy(settings.shm_key_prefix, frozenset(settings.shm_allowed_uids))
-        return cls(policy, settings.run_dir / "shm" if settings.run_dir is not None else None)
+        directory = settings.run_dir / "shm" if settings.run_dir is not None else None
+        limit = settings.max_shm_read_bytes or settings.max_body_bytes
+        return cls(policy, directory, limit, settings.decode_offload_bytes)
 
     # -- the table that the workers share ------------------------------------------------------------
     @contextmanager
@@ -127,6 +138,9 @@ class Registry:
             raise bad_request(f"name: {name!r} is not a region name (1 to 128 of letters, digits, '_', '.', ':', '-')")
         if not isinstance(body, dict) or "key" not in body or "byte_size" not in body:
             raise bad_request('body: expected {"key": KEY, "offset": N, "byte_size": N}')
+        unknown = sorted(map(str, set(body) - set(REGISTER_FIELDS)))
+        if unknown:
+            raise bad_request(f"body.{unknown[0]}: unknown field; a region has {', '.join(REGISTER_FIELDS)}")
         offset, size = count("offset", body.get("offset", 0), 0), count("byte_size", body["byte_size"], 1)
         read_only = body.get("read_only", False)
         if not isinstance(read_only, bool):
@@ -223,6 +237,10 @@ class Registry:
             shutil.rmtree(self.dir, ignore_errors=True)
 
 
+class ReadOffLoop(Exception):
+    """A decode on the event loop reached a large shared-memory read: nothing was read; decode it in a thread."""
+
+
 class Lease:
     """The regions one request reads or writes, held from its parsing until its outputs are placed.
 
@@ -235,6 +253,25 @@ class Lease:
         self.registry = registry
         self.held: dict[str, Region] = {}
         self.over = False  # released: the request has ended
+        self.read_bytes = 0  # read from regions so far, for this request's inputs
+        self.loop_thread: int | None = None  # set by service.deps.decode_off_loop: reads there may not be large
+
+    def budget(self, field: str, size: int) -> None:
+        """Count `size` more bytes of this request's shared-memory inputs before a byte is read or allocated: 413
+        past the registry's `max_read_bytes` (a 1 GiB region must not make a 249-byte request cost 1 GiB); a large
+        read asked for on the event loop raises ReadOffLoop instead, so that the decode runs again in a thread."""
+        if self.registry is None:
+            raise bad_request(f"{field}: {DISABLED}")
+        limit = self.registry.max_read_bytes
+        if self.read_bytes + size > limit:
+            raise ApiError(
+                413,
+                f"{field}: {size} bytes, with the {self.read_bytes} already read, over the {limit} bytes one request "
+                "may read from shared memory (PLANS_MAX_SHM_READ_BYTES, else PLANS_MAX_BODY_BYTES)",
+            )
+        if size >= self.registry.offload_bytes and threading.get_ident() == self.loop_thread:
+            raise ReadOffLoop(field)
+        self.read_bytes += size
 
     def _region(self, field: str, name: object) -> Region:
         if self.registry is None:
@@ -249,7 +286,9 @@ class Lease:
             return region
 
     def read(self, field: str, region: object, offset: int, size: int) -> np.ndarray:
-        """`size` bytes at `offset` (an int >= 0, checked by the caller) of the region named `region`, copied."""
+        """`size` bytes at `offset` (an int >= 0, checked by the caller) of the region named `region`, copied;
+        counted against the request's budget, and the range checked against the region, before anything is read."""
+        self.budget(field, size)
         return self._region(field, region).read(field, offset, size)
 
     def reserve(self, field: str, region: object, offset: int, size: int) -> None:

@@ -5,10 +5,10 @@ when set, as Triton's `--http-restricted-api`; 400 unless `PLANS_SHARED_MEMORY=t
 from __future__ import annotations
 
 import hmac
-import json
 
 from fastapi import APIRouter, Depends, Request, Response
 
+from service import codec
 from service.deps import Authorized, RuntimeDep, read_body
 from service.errors import ApiError, bad_request
 from service.openapi import errors
@@ -39,16 +39,23 @@ def registry(runtime: Runtime) -> Registry:
     return runtime.shm
 
 
+def register_body(raw: bytes | bytearray) -> object:
+    """The register body parsed strictly: a key given twice is a 400 (not last-wins), and so is nesting too deep
+    for the parser (a RecursionError, not a ValueError)."""
+    try:
+        return codec.load_json(raw)
+    except ApiError:
+        raise
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise bad_request(f"body: not valid JSON ({type(exc).__name__}: {exc})") from None
+
+
 @router.post(PREFIX + "/region/{name}/register", responses=errors(400, 401, 403, 413, 503))
 async def register(name: str, request: Request, runtime: RuntimeDep) -> Response:
     """Open the POSIX shared-memory object of `{"key", "offset", "byte_size"[, "read_only"]}` as region `name`
     (403 for a key outside PLANS_SHM_KEY_PREFIX or an object of another user)."""
     regions = registry(runtime)
-    try:
-        body = json.loads(await read_body(request, MAX_REGISTER_BYTES))
-    except ValueError as exc:
-        raise bad_request(f"body: not valid JSON ({exc})") from None
-    regions.register(name, body)
+    regions.register(name, register_body(await read_body(request, MAX_REGISTER_BYTES)))
     return Response(status_code=200)
 
 

@@ -9,7 +9,7 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 
 from service import codec
-from service.deps import V1_BODY, Authorized, decode_v1
+from service.deps import V1_BODY, Authorized, decode_off_loop, decode_v1
 from service.fastpath import Call, Reply, respond
 from service.openapi import INFERENCE, V1_ANSWER, errors, v1_predict_body
 
@@ -20,7 +20,10 @@ async def v1_arrays(call: Call) -> tuple[str, dict[str, np.ndarray], object]:
     """A v1 body -> (its format, its input arrays: views of the body or of shared memory, its raw parameters)."""
     fmt = codec.body_format(call.headers.get("content-type"))
     body, limit = await call.body(), call.runtime.settings.max_body_bytes
-    arrays, parameters = await call.runtime.decoder.run(len(body), decode_v1, body, fmt, limit, call.hold.lease)
+    lease = call.hold.lease
+    arrays, parameters = await decode_off_loop(
+        call.runtime.decoder, len(body), decode_v1, body, fmt, limit, lease, lease=lease
+    )
     return fmt, arrays, parameters
 
 

@@ -7,7 +7,7 @@ from importlib.metadata import version
 from fastapi import APIRouter, Request, Response
 
 from service import kserve
-from service.deps import V2_BODY, Authorized, RuntimeDep
+from service.deps import V2_BODY, Authorized, RuntimeDep, decode_off_loop
 from service.errors import ApiError, overloaded
 from service.fastpath import Call, Reply, respond
 from service.openapi import INFERENCE, V2_ANSWER, errors
@@ -65,8 +65,9 @@ async def handle_infer(call: Call) -> Reply:
     if encoding != "identity":
         raise ApiError(415, f"Content-Encoding: {encoding} is not supported; send the body uncompressed")
     body, limit = await call.body(), call.runtime.settings.max_body_bytes
-    parsed = await call.runtime.decoder.run(
-        len(body), kserve.parse_infer, body, call.headers.get(kserve.HEADER_LENGTH.lower()), limit, call.hold.lease
+    header_length, lease = call.headers.get(kserve.HEADER_LENGTH.lower()), call.hold.lease
+    parsed = await decode_off_loop(
+        call.runtime.decoder, len(body), kserve.parse_infer, body, header_length, limit, lease, lease=lease
     )
     parameters = dict(parsed.parameters)
     if parsed.outputs is not None:

@@ -28,6 +28,7 @@ def dup_msgpack(key: str) -> bytes:
 
 
 EGO = good("ego")  # (2, 3) float32
+V2_LENGTH = "Inference-Header-Content-Length"
 EGO_BIN = {"name": "ego", "shape": [2, 3], "datatype": "FP32", "parameters": {"binary_data_size": 24}}
 V1 = [  # id, model, body, headers, status, text the message must contain
     ("json-body-array", "wote", b"[1, 2]", JSN, 400, "body"),
@@ -305,6 +306,9 @@ V2 = [
         "inputs.ego",
     ),
     ("v2-gzip", "wote", (v2(v2_good())[0], {**v2(v2_good())[1], "Content-Encoding": "gzip"}), 415, "Content-Encoding"),
+    # str.isdigit takes a superscript two, int() does not; int() refuses past 4300 digits
+    ("v2-header-length-superscript", "wote", (v2(v2_good())[0], {**OCTET, V2_LENGTH: b"\xb2"}), 400, V2_LENGTH),
+    ("v2-header-length-5000-digits", "wote", v2(v2_good(), header_length="9" * 5000), 400, V2_LENGTH),
 ]
 
 

@@ -92,13 +92,15 @@ def exit_points(trajectories: np.ndarray, cfg: dict[str, Any]) -> list[np.ndarra
 class Scene:
     """What every panel shows: trajectories in metres, their colours, the highlighted ones, the exits."""
 
-    trajectories: np.ndarray  # (N, T, 2)
+    trajectories: np.ndarray  # (N, T, 2): those drawn
     colours: list[tuple[int, int, int]]
-    best: int
+    best: int  # positions in `trajectories`
     native: int | None
     exits: list[np.ndarray]
     cfg: dict[str, Any]
     scale: int
+    ids: np.ndarray  # (N,): each drawn trajectory's index in the request
+    total: int  # trajectories in the request: more than N when the cap left some out
 
 
 def draw_map(img: Image.Image, scene: Scene) -> None:
@@ -110,11 +112,11 @@ def draw_map(img: Image.Image, scene: Scene) -> None:
     highlighted = [n for n in (scene.native, scene.best) if n is not None]
     for n, line in enumerate(pixels):
         if n not in highlighted:
-            draw.line([tuple(p) for p in line], fill=scene.colours[n], width=2)
+            draw.line(line.ravel().tolist(), fill=scene.colours[n], width=2)  # flat x, y, ...: no tuple per point
     for n, colour in ((scene.native, NATIVE), (scene.best, CHOSEN)):
         if n is not None:
-            draw.line([tuple(p) for p in pixels[n]], fill=OUTLINE, width=5)
-            draw.line([tuple(p) for p in pixels[n]], fill=colour, width=3)
+            draw.line(pixels[n].ravel().tolist(), fill=OUTLINE, width=5)
+            draw.line(pixels[n].ravel().tolist(), fill=colour, width=3)
 
 
 def draw_axes(
@@ -177,12 +179,18 @@ def legend(width: int, scene: Scene, scores: np.ndarray | None) -> Image.Image:
     if scores is None:
         lines.append(("white: the predicted waypoints", CHOSEN))
     else:
+        best = int(scene.ids[scene.best])
         same = " (also the native best)" if scene.native == scene.best else ""
-        chosen = f"white: chosen anchor #{scene.best}, highest fused score {scores[scene.best]:.3g}{same}"
+        chosen = f"white: chosen anchor #{best}, highest fused score {scores[best]:.3g}{same}"
         lines.append((chosen, CHOSEN))
         if scene.native is not None and scene.native != scene.best:
-            lines.append((f"cyan: native best anchor #{scene.native}, highest input score", NATIVE))
+            lines.append((f"cyan: native best anchor #{scene.ids[scene.native]}, highest input score", NATIVE))
         lines.append((f"others by fused score, {scores.min():.3g} (dark) to {scores.max():.3g} (yellow)", TEXT))
+        if scene.total > len(scene.ids):
+            drawn = (
+                f"{len(scene.ids)} of {scene.total} anchors drawn: the highest fused scores (PLANS_RENDER_MAX_ANCHORS)"
+            )
+            lines.append((drawn, TEXT))
     if scene.exits:
         lines.append(
             (
@@ -198,6 +206,17 @@ def legend(width: int, scene: Scene, scores: np.ndarray | None) -> Image.Image:
     return img
 
 
+def drawn(count: int, scores: np.ndarray | None, best: int, native: int | None, cap: int | None) -> np.ndarray:
+    """The indices of the trajectories to draw, in order: all of them up to `cap`; past it the chosen, the native
+    best and the highest fused scores, `cap` in all (what a reader looks at: the alternatives nearest the choice)."""
+    if cap is None or count <= cap:
+        return np.arange(count)
+    must = [n for n in dict.fromkeys((best, native)) if n is not None]
+    rank = np.argsort(-scores, kind="stable") if scores is not None else np.arange(count)
+    rest = rank[~np.isin(rank, must)][: max(0, cap - len(must))]
+    return np.sort(np.concatenate([np.array(must, np.intp), rest]))
+
+
 def render_png(
     cost_map: np.ndarray,
     trajectories: np.ndarray,
@@ -205,17 +224,32 @@ def render_png(
     best: int,
     cfg: dict[str, Any],
     native: int | None = None,
+    max_drawn: int | None = None,
 ) -> bytes:
     """cost_map (4, H, W), trajectories (N, T, 2) metres, fused scores (N,) or None, the chosen index and the
-    native best (or None) -> PNG bytes: 2x2 channel panels and a legend."""
+    native best (or None) -> PNG bytes: 2x2 channel panels and a legend. At most `max_drawn` trajectories are
+    drawn (the drawing holds the GIL, about 0.15 ms per trajectory and panel): the chosen, the native best and
+    those of highest fused score; the legend says how many of how many."""
     h, w = cost_map.shape[1:]
     scale = max(1, int(np.ceil(PANEL_PX / max(h, w))))
+    ids = drawn(len(trajectories), scores, best, native, max_drawn)
     if scores is not None:
         span = float(scores.max() - scores.min()) or 1.0
-        colours = [tuple(int(c) for c in rgb) for rgb in colormap((scores - scores.min()) / span, "plasma")]
+        colours = [tuple(int(c) for c in rgb) for rgb in colormap((scores[ids] - scores.min()) / span, "plasma")]
     else:
-        colours = [CHOSEN] * len(trajectories)
-    scene = Scene(trajectories, colours, best, native, exit_points(trajectories, cfg), cfg, scale)
+        colours = [CHOSEN] * len(ids)
+    shown, at = trajectories[ids], {int(i): k for k, i in enumerate(ids)}
+    scene = Scene(
+        shown,
+        colours,
+        at[best],
+        at.get(native) if native is not None else None,
+        exit_points(shown, cfg),
+        cfg,
+        scale,
+        ids,
+        len(trajectories),
+    )
     cells = [channel_cell(cost_map[k], name, scene) for k, name in enumerate(CHANNELS)]
     cw, ch = cells[0].size
     notes = legend(2 * cw, scene, scores)

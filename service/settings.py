@@ -78,6 +78,13 @@ class Settings(BaseSettings):
         "default",
     )
     max_anchors: int | None = Field(None, ge=1, description="largest A per request; unset: the graphs' exported range")
+    render_max_anchors: int = Field(
+        1024,
+        ge=1,
+        le=1 << 16,
+        description="anchors a render draws at most: the chosen, the native best and those of highest fused score "
+        "(the drawing holds the GIL for about 0.15 ms per anchor and panel); the legend says how many were drawn",
+    )
     max_history: int | None = Field(
         None, ge=2, description="largest history length L; unset: the graphs' exported range"
     )

@@ -32,7 +32,8 @@ async def handle(call: Call) -> Reply:
             native = int(np.argmax(given[0]))
     else:
         trajectories, scores, best = out["waypoints"][:1], None, 0
-    png = await asyncio.to_thread(render_png, out["cost_map"][0], trajectories, scores, best, api.config, native)
+    cap = call.runtime.settings.render_max_anchors  # drawing holds the GIL: off the loop is not enough
+    png = await asyncio.to_thread(render_png, out["cost_map"][0], trajectories, scores, best, api.config, native, cap)
     return Reply(png, "image/png", {})
 
 
@@ -45,5 +46,6 @@ async def handle(call: Call) -> Reply:
 )
 async def render(model: str, request: Request) -> Response:
     """Sample 0 of the request: four channel panels with metre axes and colour bars; anchors coloured by fused score,
-    the chosen one white and the native best (highest input score) cyan; or the predicted waypoints."""
+    the chosen one white and the native best (highest input score) cyan; or the predicted waypoints. Past
+    PLANS_RENDER_MAX_ANCHORS (1024) anchors only the chosen, the native best and the highest fused scores are drawn."""
     return await respond(request, handle, model)

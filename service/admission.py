@@ -5,8 +5,10 @@ refuses (503 + `Retry-After`, `Connection: close`, nothing read) a request that 
 its concurrent-request limit, past its budget of body bytes in flight (declared `Content-Length`; a chunked
 body is counted as it arrives) or onto a model queue that is already full. It then bounds the wait for each
 body chunk: a stalled upload ends with 408 and the connection is closed. Health and readiness probes are
-never refused or counted. `HeaderDeadline` does the same for the request line and headers, which uvicorn
-reads before any ASGI code runs. `DecodePool` moves the decoding of large bodies off the event loop.
+never refused or counted, nor is `/metrics`: they are the reserved budget that a flood of requests cannot take.
+What uvicorn handles outside ASGI (a request's line and headers, an answer's bytes once handed to it) is bounded
+by service/http_protocol.py; an admitted request carries its budget in its scope (`BUDGET_KEY`), so that its
+unsent answer counts against it. `DecodePool` moves the decoding of large bodies off the event loop.
 """
 
 from __future__ import annotations
@@ -27,15 +29,16 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 T = TypeVar("T")
 
-PROBES = re.compile(r"^/v2/health/(live|ready)$|^/v2/models/[^/]+/ready$")  # never refused, never counted
+PROBES = re.compile(r"^/v2/health/(live|ready)$|^/v2/models/[^/]+/ready$|^/metrics$")  # never refused or counted
 INFERENCE = re.compile(r"^/v[12]/models/(?P<model>[^/]+)/(predict|render|infer)$")  # routes that queue work
-PROBE_ROOM = 64  # uvicorn's limit_concurrency is max_connections plus this: probes still pass at the limit
+BUDGET_KEY = "plans.budget"  # scope key: the Budget that admitted the request (its unsent answer counts there)
 CLOSE = {"Connection": "close"}  # the rest of a refused or stalled body is never read: the connection goes
 
 
 @dataclass
 class Budget:
-    """What is admitted now: requests and the body bytes they declared (or sent), against their limits."""
+    """What is admitted now: requests, the body bytes they declared (or sent) and the bytes of answers still
+    waiting for their clients (service/http_protocol.py), against their limits."""
 
     max_requests: int
     max_bytes: int
@@ -48,8 +51,8 @@ class Budget:
             return f"server: {self.requests} requests in flight, the limit (PLANS_MAX_CONNECTIONS); retry shortly"
         if self.bytes + nbytes > self.max_bytes:
             return (
-                f"server: {self.bytes} body bytes in flight and this request declares {nbytes}, over "
-                f"PLANS_MAX_INFLIGHT_BYTES={self.max_bytes}; retry shortly"
+                f"server: {self.bytes} bytes of bodies and unsent answers in flight and this request declares "
+                f"{nbytes}, over PLANS_MAX_INFLIGHT_BYTES={self.max_bytes}; retry shortly"
             )
         return None
 
@@ -80,6 +83,7 @@ class Admission:
             return
         self.budget.requests += 1
         self.budget.bytes += reserved
+        scope[BUDGET_KEY] = self.budget
         body = BodyReader(receive, self.budget, reserved, self.body_timeout_s)
         started = False
 
@@ -181,51 +185,3 @@ class DecodePool:
             return decode(*args)
         async with self._slots:
             return await asyncio.to_thread(decode, *args)
-
-
-def header_deadline(base: type, timeout_s: float) -> type:
-    """uvicorn's HTTP protocol class `base` with a deadline on each request's line and headers (httptools only).
-
-    uvicorn arms no timer on a new connection, and cancels its keep-alive timer on the first byte of the
-    next request, so a client that sends part of its headers and stops holds the connection for ever (h11
-    bounds their size, `h11_max_incomplete_event_size`, not their time). This closes a connection whose
-    headers are not complete `timeout_s` after it opened or after its request's first byte.
-    """
-    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol  # here: httptools is optional for uvicorn
-
-    if not issubclass(base, HttpToolsProtocol):
-        return base
-
-    class HeaderDeadline(base):  # type: ignore[misc, valid-type]
-        _deadline: asyncio.TimerHandle | None = None
-
-        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-            super().connection_made(transport)
-            self._arm()
-
-        def on_message_begin(self) -> None:
-            super().on_message_begin()
-            self._arm()  # a keep-alive connection's next request: its headers get the same deadline
-
-        def on_headers_complete(self) -> None:
-            self._disarm()
-            super().on_headers_complete()
-
-        def connection_lost(self, exc: Exception | None) -> None:
-            self._disarm()
-            super().connection_lost(exc)
-
-        def _arm(self) -> None:
-            self._disarm()
-            self._deadline = self.loop.call_later(timeout_s, self._late)
-
-        def _disarm(self) -> None:
-            if self._deadline is not None:
-                self._deadline.cancel()
-                self._deadline = None
-
-        def _late(self) -> None:
-            if not self.transport.is_closing():
-                self.transport.close()
-
-    return HeaderDeadline

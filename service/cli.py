@@ -11,6 +11,7 @@ import argparse
 import importlib.util
 import logging
 import os
+import resource
 import signal
 import sys
 import time
@@ -18,14 +19,13 @@ from types import FrameType
 
 import uvicorn
 from pydantic import ValidationError
-from uvicorn.protocols.http.auto import AutoHTTPProtocol
 
 from model.cli import HelpFormatter
 from service import workers
-from service.admission import PROBE_ROOM, header_deadline
 from service.app import LOG_FORMAT, create_app
 from service.drain import Drain, busy_connections, counting_protocol
 from service.engine import select_providers, usable_providers
+from service.http_protocol import Limits, bounded_protocol
 from service.memory import fix_mmap_threshold
 from service.model_api import ModelAPI
 from service.settings import Settings
@@ -33,6 +33,7 @@ from service.settings import Settings
 log = logging.getLogger("plans.cli")
 EXIT_GRACE_S = 1.0  # after the drain: how long uvicorn may take to close connections before it cancels requests
 LOOP = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio"  # uvicorn[standard] ships it: measured faster
+SPARE_FILES = 256  # descriptors kept free below the open-file limit for graphs, shared memory, gRPC and logs
 
 
 class DrainingServer(uvicorn.Server):
@@ -83,7 +84,9 @@ def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: 
     """One server process: alone, or one worker of `--workers` (its own SO_REUSEPORT socket on the port)."""
     fix_mmap_threshold(settings.malloc_mmap_threshold)  # before any request buffer exists (service/memory.py)
     app = create_app(settings)
-    protocol = counting_protocol(header_deadline(AutoHTTPProtocol, settings.body_timeout_s))
+    # No limit_concurrency: uvicorn's counts open sockets, so idle ones would refuse every request; admission
+    # counts requests in flight (service/admission.py), the protocol bounds connections (service/http_protocol.py)
+    protocol = counting_protocol(bounded_protocol(Limits.of(settings, open_connections(settings))))
     config = uvicorn.Config(
         app,
         host=host,
@@ -92,12 +95,27 @@ def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: 
         timeout_graceful_shutdown=EXIT_GRACE_S,
         http=protocol,
         loop=LOOP,
-        limit_concurrency=settings.max_connections + PROBE_ROOM,
     )
     server = DrainingServer(config, app.state.drain, settings.drain_timeout_s, os.getppid() if worker else None)
     server.run(sockets=[workers.reuse_port_socket(host, port)] if worker else None)
     if not server.started:
         sys.exit(workers.STARTUP_FAILURE)
+
+
+def open_connections(settings: Settings) -> int:
+    """PLANS_MAX_OPEN_CONNECTIONS, lowered below the open-file limit: past that limit accept fails and no
+    connection can be made room for."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    fits = soft - SPARE_FILES if soft != resource.RLIM_INFINITY else settings.max_open_connections
+    if fits < settings.max_open_connections:
+        log.warning(
+            "PLANS_MAX_OPEN_CONNECTIONS=%d is above the open-file limit (%d) less %d: using %d",
+            settings.max_open_connections,
+            soft,
+            SPARE_FILES,
+            max(fits, 2),
+        )
+    return max(min(fits, settings.max_open_connections), 2)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -67,6 +67,30 @@ class Settings(BaseSettings):
         description="longest wait for a request's headers and "
         "for each chunk of its body: 408 and the connection closed past it",
     )
+    max_header_bytes: int = Field(
+        64 << 10, ge=1024, le=16 << 20, description="a request's line and headers together: 431 and closed past it"
+    )
+    max_headers: int = Field(100, ge=8, le=10_000, description="headers per request: 431 and closed past it")
+    max_header_value_bytes: int = Field(
+        8 << 10, ge=256, le=16 << 20, description="one header's value: 431 and closed past it"
+    )
+    max_url_bytes: int = Field(8 << 10, ge=256, le=16 << 20, description="a request's URL: 414 and closed past it")
+    idle_timeout_s: float = Field(
+        5.0, gt=0.0, le=3600.0, description="a new connection that sends nothing for this long is closed"
+    )
+    max_open_connections: int = Field(
+        4096,
+        ge=2,
+        description="open HTTP connections; one more closes the connection waiting longest with no request in "
+        "the app (kept below the process's open-file limit)",
+    )
+    send_timeout_s: float = Field(
+        30.0,
+        gt=0.0,
+        le=3600.0,
+        description="longest wait for a client to take an answer that filled the send buffer: the connection is "
+        "dropped past it (the answer's unsent bytes count against max_inflight_bytes meanwhile)",
+    )
     decode_offload_bytes: int = Field(1 << 20, ge=0, description="bodies this large decode in a worker thread")
     decode_threads: int = Field(2, ge=1, le=64, description="large bodies decoded at once")
     malloc_mmap_threshold: int = Field(

@@ -45,8 +45,9 @@ class PlanSConfig:
     rule_lane_half_width: float = 1.75  # drivability corridor: within this of the route centreline, m
     rule_cell_m: float = 0.25  # the rule dilates on a grid of cells of about this size, then averages to the grid
     weight_decay: float = 1e-4  # AdamW, as in the paper
-    # ablation switches (issue 16); the defaults are the shipped behaviour, so older checkpoints load unchanged
-    cost_target: str = "styled"  # BCE target: "styled" (margin of the scene's style) or "style_free" (paper's)
+    # ablation switches; the defaults are the shipped behaviour (a checkpoint stores every field, so one trained
+    # before a default changed loads as it was trained)
+    cost_target: str = "style_free"  # BCE target: "style_free" (the paper's: neutral margin, smoothed) or "styled"
     target_sigma_m: float = 1.0  # Gaussian smoothing of the style_free target, metres (resolution-free)
     host_future: str = "oracle"  # host's predicted occupancy: "oracle" (true future), "noisy" or "lagged"
     use_film: bool = True  # False: the decoder without dual AdaFiLM (style and ego inputs kept, unread)

@@ -10,6 +10,7 @@ from pathlib import Path
 from model.checkpoint import load_checkpoint
 from model.cli import HelpFormatter
 from model.eval.report import markdown, write_report
+from model.world.expert import REGIMES
 
 TRAIN_MODEL = "plans-train --preset PRESET --out DIR"
 # a variant trained like for like: the shipped settings (1000 steps, batch 4, 50 x 50) with its switches
@@ -53,13 +54,21 @@ def main(argv: list[str] | None = None) -> None:
         " ('neither' also gives the paired difference both - neither and its goal)",
     )
     parser.add_argument(
+        "--regime",
+        choices=tuple(REGIMES),
+        default="stress",
+        help="the world's regime: stress (host blind to obstacles in 60%% of scenes) or navsim (12%%)",
+    )
+    parser.add_argument(
         "--grid", type=int, nargs=2, metavar=("H", "W"), help="evaluate at another grid of the same extent"
     )
     args = parser.parse_args(argv)
     grid = {"grid_h": args.grid[0], "grid_w": args.grid[1]} if args.grid else {}
     model = load_checkpoint(checkpoint_file("--checkpoint", args.checkpoint, TRAIN_MODEL), **grid)
     variants = {name: load_checkpoint(path, **grid) for name, path in variant_files(parser, args.variant).items()}
-    report, written = write_report(model, args.out, args.scenes, args.seed, args.batch_size, variants, args.checkpoint)
+    report, written = write_report(
+        model, args.out, args.scenes, args.seed, args.batch_size, variants, args.checkpoint, args.regime
+    )
     print(markdown(report))
     print(f"wrote {', '.join(str(p) for p in written)} and the planning figure into {args.out}")
 

@@ -5,8 +5,10 @@ checkpoint that carries them (same weights). Every number here is measured in th
   expert's nearest anchor under the fused scores at lambda = 1, the planning loss the learned and residual maps
   are trained with. It needs no driving metric and no held-out scene, and it makes an inert cost (the rule's c sits
   where log(1 - sigmoid(c)) is about 0) bite exactly as much as imitating the expert asks for.
-- the default lambda, per source, on VALIDATION scenes (a split of their own, apart from plans-eval's test scenes):
-  the lambda of the sweep with the best mean PDMS-like score (model.eval.driving)."""
+- the default lambda, per source, on VALIDATION scenes (a split of their own, apart from plans-eval's test scenes)
+  of both regimes of the world (model.world.expert.REGIMES: the same scenes, hosts blind in 60% and 12% of them):
+  the lambda of the sweep with the best PDMS-like score (model.eval.driving) averaged over the two regimes, one
+  lambda served whatever the host. A lambda at either end of the sweep is recorded as such (`at_edge`)."""
 
 from __future__ import annotations
 
@@ -33,15 +35,21 @@ from model.losses import nearest_anchor
 from model.presets import PlanS, preset_for
 from model.presets.wote import scorer_outputs
 from model.world import TRAIN_SPLIT
+from model.world.expert import REGIMES
 
 VALID_SPLIT = 2  # first entry of a validation scene's seed: training scenes use 0, plans-eval's test scenes 1
-TRAIN_SCENES, VALID_SCENES = 256, 100
+TRAIN_SCENES, VALID_SCENES = 256, 300
 
 
-def collect(model: PlanS, split: int, seed: int, scenes: int, batch_size: int, tables: bool) -> dict:
+def collect(
+    model: PlanS, split: int, seed: int, scenes: int, batch_size: int, tables: bool, regime: str = "stress"
+) -> dict:
     """Over `scenes` scenes of a split: each source's uncalibrated anchor cost (N, A), the native scores (N, A),
     the expert's nearest anchor (N,) and, if asked, every candidate's driving metrics and per-scene samples."""
-    world, acc = preset_for(model.cfg).world(), {"costs": {s: [] for s in COST_SOURCES}, "scores": [], "target": []}
+    world, acc = (
+        preset_for(model.cfg).world(regime),
+        {"costs": {s: [] for s in COST_SOURCES}, "scores": [], "target": []},
+    )
     acc |= {"tables": [], "samples": [], "anchors": []}
     with torch.no_grad():
         for chunk in tqdm(range(0, scenes, batch_size), desc=f"scenes of split {split}", leave=False):
@@ -93,11 +101,11 @@ def lambda_sweep(cost: torch.Tensor, valid: dict) -> dict[float, dict[str, float
 def calibrate(
     model: PlanS, seed: int, train_scenes: int, valid_scenes: int, batch_size: int
 ) -> tuple[Calibration, dict]:
-    """Fit every source's calibration (training scenes) and default lambda (validation scenes); returns it and
-    the record of the fit (the validation sweep of every source)."""
+    """Fit every source's calibration (training scenes) and default lambda (validation scenes of both regimes);
+    returns it and the record of the fit (every source's validation sweep in each regime)."""
     set_calibration(model, identity(model))
     train = collect(model, TRAIN_SPLIT, seed, train_scenes, batch_size, tables=False)
-    valid = collect(model, VALID_SPLIT, seed, valid_scenes, batch_size, tables=True)
+    valid = {r: collect(model, VALID_SPLIT, seed, valid_scenes, batch_size, True, r) for r in REGIMES}
     calibration, record = (
         {},
         {
@@ -106,24 +114,33 @@ def calibrate(
             "seed": seed,
             "train_split": TRAIN_SPLIT,
             "valid_split": VALID_SPLIT,
+            "regimes": list(REGIMES),
+            "lambdas": list(LAMBDAS),
             "sources": {},
         },
     )
     for source in COST_SOURCES:
         scale, offset = fit_scale_offset(train["costs"][source], train["scores"], train["target"])
-        table = lambda_sweep(scale * valid["costs"][source] + offset, valid)
-        best = max(LAMBDAS, key=lambda lam: (table[lam]["score"], -lam))  # a tie goes to the smaller lambda
+        tables = {r: lambda_sweep(scale * v["costs"][source] + offset, v) for r, v in valid.items()}
+        pooled = {lam: float(np.mean([t[lam]["score"] for t in tables.values()])) for lam in LAMBDAS}
+        best = max(LAMBDAS, key=lambda lam: (pooled[lam], -lam))  # a tie goes to the smaller lambda
         calibration[source] = SourceCalibration(scale, offset, best)
         record["sources"][source] = {
             "scale": scale,
             "offset": offset,
             "default_lambda": best,
-            "validation": {f"{lam:g}": v for lam, v in table.items()},
+            "at_edge": best in (LAMBDAS[0], LAMBDAS[-1]),
+            "validation_mean_score": {f"{lam:g}": v for lam, v in pooled.items()},
+            "validation": {r: {f"{lam:g}": v for lam, v in t.items()} for r, t in tables.items()},
         }
-    native_idx = valid["scores"].argmax(dim=1).numpy()
-    native = selection_metrics(valid["tables"], native_idx, valid["samples"], valid["anchors"])
-    record["native_validation"] = {k: float(np.mean(native[k])) for k in ("score", "collision", "progress_m")}
+    record["native_validation"] = {}
+    for r, v in valid.items():
+        native = selection_metrics(v["tables"], v["scores"].argmax(dim=1).numpy(), v["samples"], v["anchors"])
+        record["native_validation"][r] = {k: float(np.mean(native[k])) for k in ("score", "collision", "progress_m")}
     set_calibration(model, calibration)
+    edges = [s for s, v in record["sources"].items() if v["at_edge"]]
+    if edges:
+        print(f"calibrate: WARNING: the default lambda of {', '.join(edges)} sits at an end of the sweep {LAMBDAS}")
     return calibration, record
 
 

@@ -61,11 +61,17 @@ def _mean(per_scene: dict) -> dict:
 
 
 def evaluate(
-    model: PlanS, scenes: int, seed: int, batch_size: int, variants: dict[str, PlanS] | None = None
+    model: PlanS,
+    scenes: int,
+    seed: int,
+    batch_size: int,
+    variants: dict[str, PlanS] | None = None,
+    regime: str = "stress",
 ) -> Evaluation:
-    """Run the held-out (test) scenes, split EVAL_SPLIT: distinct from training and validation scenes."""
+    """Run the held-out (test) scenes, split EVAL_SPLIT: distinct from training and validation scenes, in one of
+    the world's regimes (model.world.expert.REGIMES)."""
     cfg, preset = model.cfg, preset_for(model.cfg)
-    world, variants = preset.world(), variants or {}
+    world, variants = preset.world(regime), variants or {}
     probs, gts, plan, style = {}, [], {}, {}
     keep = None
     with torch.no_grad():
@@ -86,6 +92,7 @@ def evaluate(
         "scenes": scenes,
         "seed": seed,
         "split": EVAL_SPLIT,
+        "regime": regime,
         "grid": [cfg.grid_h, cfg.grid_w],
     }
     if calibration := get_calibration(model):

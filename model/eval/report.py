@@ -138,11 +138,12 @@ def write_report(
     batch_size: int,
     variants: dict[str, PlanS] | None = None,
     checkpoint: Path | None = None,
+    regime: str = "stress",
 ) -> tuple[dict, list[Path]]:
     """Evaluate and write report.json, report.md, the figures and (wote) the per-scene CSVs into `out`;
     returns the report and the files written (besides the preset's planning figure)."""
     out.mkdir(parents=True, exist_ok=True)
-    report, kept, per_scene, tokens = evaluate(model, scenes, seed, batch_size, variants)
+    report, kept, per_scene, tokens = evaluate(model, scenes, seed, batch_size, variants, regime)
     if checkpoint is not None:
         report["checkpoint"] = {"file": checkpoint.name, "sha256": hashlib.sha256(checkpoint.read_bytes()).hexdigest()}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")

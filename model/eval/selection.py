@@ -15,8 +15,11 @@ from model.eval.driving import (
 )
 from model.fusion import fuse_rewards
 from model.world import WorldSample
+from model.world.expert import lane_follow
 
-LAMBDAS = (0.5, 1.0, 2.0, 4.0, 8.0)  # the sweep every source is evaluated over (and its default chosen from)
+# the sweep every source is evaluated over and its default chosen from: log-spaced, wide enough that the optimum
+# is inside it (a choice at either end is reported as a missed goal, not taken as an optimum)
+LAMBDAS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 NATIVE = "native"
 EXPERT = "expert"  # the expert's own plan, scored like a selection: the reference
 
@@ -45,12 +48,15 @@ def candidate_tables(
     samples: list[WorldSample], anchors: torch.Tensor, dt: float
 ) -> tuple[list[dict[str, np.ndarray]], list[dict[str, np.ndarray]]]:
     """NAVSIM's columns (and progress in metres) of every candidate anchor (B, A, T, 2) in each scene, and of the
-    expert's own plan (progress normalised by the same best safe anchor)."""
+    expert's own plan. Progress is normalised by the best safe anchor's, capped at what the scene's style drives
+    on a free road in the horizon (the role of NAVSIM's speed limit for its PDM-Closed reference): an anchor
+    faster than any driver of that style would go earns no more than full progress."""
     tables, experts = [], []
     for s, a in zip(samples, anchors[..., :2].double().numpy(), strict=True):
         previous = previous_pose(s.history)
         table = candidate_metrics(s.scene, a, previous, dt)
-        best = best_safe_progress(table)
+        free = float(lane_follow(s.scene, a.shape[1], dt, brake_for_blockers=False)[-1, 0])
+        best = min(best_safe_progress(table), free)
         tables.append(pdm_scores(table, best))
         experts.append(pdm_scores(candidate_metrics(s.scene, s.expert[None].astype(np.float64), previous, dt), best))
     return tables, experts
@@ -67,12 +73,15 @@ def selection_metrics(
 
 
 def with_derived(out: dict[str, np.ndarray], traj: np.ndarray, samples: list[WorldSample]) -> dict[str, np.ndarray]:
-    """NAVSIM's per-scene columns plus collision and off-road (0/1), the mean L2 to the expert of the trajectories
-    (B, T, 2) and the expert's progress (m)."""
+    """NAVSIM's per-scene columns plus collision and off-road (0/1), safe EP (ego progress where the plan neither
+    collides nor leaves the road, else 0), the mean L2 to the expert of the trajectories (B, T, 2) and the expert's
+    progress (m)."""
     expert = np.stack([s.expert for s in samples])
+    collision = (out["no_at_fault_collisions"] < 1.0).astype(float)
     return out | {
-        "collision": (out["no_at_fault_collisions"] < 1.0).astype(float),
+        "collision": collision,
         "offroad": 1.0 - out["drivable_area_compliance"],
+        "safe_ep": out["ego_progress"] * (1.0 - collision) * out["drivable_area_compliance"],
         "l2": np.linalg.norm(traj - expert, axis=-1).mean(axis=-1),
         "expert_progress_m": np.maximum(expert[:, -1, 0], 0.0),
     }

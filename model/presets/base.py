@@ -81,8 +81,8 @@ class Preset(ABC):
     def plan_inputs(self) -> PlanInputs:
         """The frozen host's planning inputs, computed from its own plan for each synthetic batch."""
 
-    def world(self) -> World:
-        return World(self.cfg, self.plan_inputs(), self.semantic_shape, self.history_len)
+    def world(self, regime: str = "stress") -> World:
+        return World(self.cfg, self.plan_inputs(), self.semantic_shape, self.history_len, regime)
 
     # -- example inputs --------------------------------------------------------------------------------
     def example_inputs(self, graph: str, batch: int = 2, anchors: int | None = None, seed: int = 0) -> Batch:

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from model.config import PlanSConfig
-from model.world.expert import ego_history, expert_trajectory, host_reference
+from model.world.expert import REGIMES, ego_history, expert_trajectory, host_reference
 from model.world.host import HostEncoder
 from model.world.raster import cost_gt, cost_masks, future_occupancy, semantic_raster
 from model.world.scene import SPEED_RANGE, Scene, sample_scene
@@ -35,23 +35,35 @@ class WorldSample:
 
 
 def sample_world(
-    rng: np.random.Generator, cfg: PlanSConfig, history_len: int, style: np.ndarray | None = None
+    rng: np.random.Generator,
+    cfg: PlanSConfig,
+    history_len: int,
+    style: np.ndarray | None = None,
+    regime: str = "stress",
 ) -> WorldSample:
-    """Style and speed, a history driven with them, a scene around the ego, the expert's and the host's plans."""
+    """Style and speed, a history driven with them, a scene around the ego, the expert's and the host's plans;
+    `regime` (REGIMES) sets the share of hosts blind to obstacles, nothing else, so both regimes share scenes."""
     style = rng.uniform(0.0, 1.0, 2) if style is None else np.asarray(style, dtype=np.float64)
     history, ego = ego_history(rng, style, rng.uniform(*SPEED_RANGE), history_len, cfg.dt)
     scene = sample_scene(rng, cfg, float(ego[0]), style)
     expert = expert_trajectory(scene, cfg.horizon, cfg.dt)
-    return WorldSample(scene, history, ego, expert, host_reference(rng, scene, expert, cfg.dt))
+    return WorldSample(scene, history, ego, expert, host_reference(rng, scene, expert, cfg.dt, REGIMES[regime]))
 
 
 class World:
     """Batches of synthetic samples for one preset config, in the shard format of model.data."""
 
     def __init__(
-        self, cfg: PlanSConfig, plan_inputs: PlanInputs, semantic_shape: tuple[int, int], history_len: int
+        self,
+        cfg: PlanSConfig,
+        plan_inputs: PlanInputs,
+        semantic_shape: tuple[int, int],
+        history_len: int,
+        regime: str = "stress",
     ) -> None:
-        self.cfg, self.plan_inputs = cfg, plan_inputs
+        if regime not in REGIMES:
+            raise ValueError(f"regime={regime!r}: expected one of {', '.join(REGIMES)}")
+        self.cfg, self.plan_inputs, self.regime = cfg, plan_inputs, regime
         self.semantic_shape, self.history_len = semantic_shape, history_len
         self.host = HostEncoder(cfg)
 
@@ -60,7 +72,10 @@ class World:
     ) -> tuple[dict[str, torch.Tensor], list[WorldSample]]:
         """`size` samples, sample i seeded by (*key, i): deterministic in the key."""
         cfg = self.cfg
-        samples = [sample_world(np.random.default_rng([*key, i]), cfg, self.history_len, style) for i in range(size)]
+        samples = [
+            sample_world(np.random.default_rng([*key, i]), cfg, self.history_len, style, self.regime)
+            for i in range(size)
+        ]
         semantic = torch.from_numpy(np.stack([semantic_raster(s.scene, cfg, *self.semantic_shape) for s in samples]))
         occupancy = np.stack(
             [

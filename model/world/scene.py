@@ -20,6 +20,8 @@ P_BLOCKER = 0.3  # a static obstacle in the ego lane ahead
 P_LEAD = 0.3  # a slow vehicle in the ego lane ahead
 P_CROSSING = 0.2  # a pedestrian crossing the road ahead
 SPEED_RANGE = (2.0, 14.0)  # ego speed now, m/s
+SEEN_DECEL = 3.0  # m/s^2: what blocks the ego lane appears where stopping for it needs no more than this
+SEEN_GAP = 3.0 + 2 * EGO_HALF[0]  # m added to that stopping distance (the expert's stop gap, two half lengths)
 
 
 @dataclass(frozen=True)
@@ -102,9 +104,12 @@ def sample_boxes(
         lane = rng.choice(others) if len(others) else right - 0.5
         half = CONE_HALF if rng.random() < 0.6 else BARRIER_HALF
         boxes.append(_box(k, rng.uniform(lo, hi), lane + rng.uniform(-1.0, 1.0), half, 0.0, STATIC))
-    if rng.random() < P_BLOCKER:  # something stands in the ego lane ahead
+    near = max(8.0, speed * speed / (2.0 * SEEN_DECEL) + SEEN_GAP)  # a hazard nearer than this is a crash already
+    ahead = (near, max(near, hi - 2.0))  # where hazards in the ego lane start: seen in time, inside the grid
+    seen = near < hi - 2.0
+    if rng.random() < P_BLOCKER and seen:  # something stands in the ego lane ahead
         half = (CAR_HALF, BARRIER_HALF, CONE_HALF)[rng.integers(0, 3)]
-        boxes.append(_box(k, rng.uniform(8.0, 24.0), rng.uniform(-0.6, 0.6), half, 0.0, STATIC))
+        boxes.append(_box(k, rng.uniform(*ahead), rng.uniform(-0.6, 0.6), half, 0.0, STATIC))
     for _ in range(rng.integers(1, 5)):  # traffic in the other lanes
         if len(others):
             boxes.append(
@@ -117,22 +122,22 @@ def sample_boxes(
                     VEHICLE,
                 )
             )
-    if rng.random() < P_LEAD:  # a slow vehicle ahead in the ego lane
+    if rng.random() < P_LEAD and seen:  # a slow vehicle ahead in the ego lane
         boxes.append(
-            _box(k, rng.uniform(8.0, 22.0), rng.uniform(-0.3, 0.3), CAR_HALF, rng.uniform(0.0, 0.6 * speed), VEHICLE)
+            _box(k, rng.uniform(*ahead), rng.uniform(-0.3, 0.3), CAR_HALF, rng.uniform(0.0, 0.6 * speed), VEHICLE)
         )
     for _ in range(rng.integers(0, 5)):  # pedestrians walking along the walkways
         side = right - 0.5 * walk_w if rng.random() < 0.5 else left + 0.5 * walk_w
         direction = 0.0 if rng.random() < 0.5 else np.pi
         x = rng.uniform(lo, hi)
         boxes.append(_box(k, x, side, PED_HALF, rng.uniform(0.8, 1.6), PEDESTRIAN, np.arctan(k * x) + direction))
-    if rng.random() < P_CROSSING:  # a pedestrian crossing ahead, from one walkway to the other
+    if rng.random() < P_CROSSING and seen:  # a pedestrian crossing ahead, from one walkway to the other
         from_right = rng.random() < 0.5
         start = (right - 0.3 if from_right else left + 0.3) - rng.uniform(0.0, 2.0) * (1 if from_right else -1)
         boxes.append(
             _box(
                 k,
-                rng.uniform(8.0, 25.0),
+                rng.uniform(*ahead),
                 start,
                 PED_HALF,
                 rng.uniform(1.0, 1.6),
@@ -142,7 +147,10 @@ def sample_boxes(
         )
     arr = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     near_ego = box_distance(arr, np.zeros(1), np.zeros(1))[:, 0] < EGO_HALF[0] + 1.0
-    return arr[~near_ego]
+    reach = np.abs(np.sin(arr[:, 2] - np.arctan(k * arr[:, 0]))) * arr[:, 3] + arr[:, 4]  # lateral half extent
+    in_lane = np.abs(arr[:, 1] - 0.5 * k * arr[:, 0] ** 2) - reach < EGO_HALF[1] + 0.5
+    unseen = in_lane & (arr[:, 0] - arr[:, 3] > 0.0) & (arr[:, 0] - arr[:, 3] < near)  # too close to stop for
+    return arr[~near_ego & ~unseen]
 
 
 def sample_scene(rng: np.random.Generator, cfg: PlanSConfig, speed: float, style: np.ndarray) -> Scene:

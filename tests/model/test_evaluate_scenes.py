@@ -13,6 +13,7 @@ from model.analyze import main as analyze_main
 from model.checkpoint import save_checkpoint
 from model.eval.driving import COLUMNS
 from model.eval.seeds import seed_summary
+from model.eval.selection import with_derived
 from model.eval.stats import bootstrap, mean_interval, ratio_interval
 from model.evaluate import main
 from model.presets import PlanS
@@ -27,6 +28,8 @@ def evaluated(tmp_path_factory):
     torch.manual_seed(0)
     ckpt = save_checkpoint(PlanS(tiny_wote()), tmp / "m.safetensors")
     main(["--checkpoint", str(ckpt), "--out", str(tmp / "rep"), "--scenes", "6", "--batch-size", "3"])
+    args = ["--checkpoint", str(ckpt), "--out", str(tmp / "navsim"), "--scenes", "6", "--batch-size", "3"]
+    main([*args, "--regime", "navsim"])
     return tmp / "rep"
 
 
@@ -56,14 +59,38 @@ def test_plans_analyze_reads_the_csvs_and_joins_every_scene(evaluated, tmp_path)
 
 
 def test_goals_keep_every_source_and_intervals_hold_their_value(evaluated):
-    report = json.loads((evaluated / "report.json").read_text())
+    stress = json.loads((evaluated / "report.json").read_text())
+    navsim = json.loads((evaluated.parent / "navsim" / "report.json").read_text())
+    assert (stress["regime"], navsim["regime"]) == ("stress", "navsim")
     for source in ("learned", "rule", "residual"):
-        assert {f"collision_cut_{source}", f"progress_kept_{source}"} <= set(report["goals"])
-    assert {"collision_cut_rule_min", "pdms_learned_over_native"} <= set(report["goals"])
-    for row in report["headline"].values():
-        for x in row.values():
-            assert x["lo"] - 1e-9 <= x["value"] <= x["hi"] + 1e-9 or np.isnan(x["value"])
-    assert set(report["calibration"]) == {"learned", "rule", "residual"}
+        assert {f"collision_cut_{source}", f"safe_ep_{source}", f"lambda_interior_{source}"} <= set(stress["goals"])
+        assert {f"pdms_gain_{source}", f"ttc_up_{source}", f"ep_kept_{source}"} <= set(navsim["goals"])
+        # an uncalibrated model serves lambda 1: inside the sweep
+        assert stress["goals"][f"lambda_interior_{source}"] == {
+            "value": 1.0,
+            "target": "inside (0.25, 64)",
+            "met": True,
+        }
+    assert {"collision_cut_rule_interval", "rule_vs_learned"} <= set(stress["goals"]) ^ set(navsim["goals"])
+    for report in (stress, navsim):
+        for row in report["headline"].values():
+            for x in row.values():
+                assert x["lo"] - 1e-9 <= x["value"] <= x["hi"] + 1e-9 or np.isnan(x["value"])
+        assert set(report["calibration"]) == {"learned", "rule", "residual"}
+
+
+def test_safe_ep_is_progress_only_where_the_plan_neither_collides_nor_leaves_the_road():
+    out = {
+        "ego_progress": np.array([0.8, 0.9, 0.7, 1.0]),
+        "no_at_fault_collisions": np.array([1.0, 0.5, 1.0, 0.0]),
+        "drivable_area_compliance": np.array([1.0, 1.0, 0.0, 1.0]),
+    }
+
+    class Sample:
+        expert = np.zeros((8, 2))
+
+    derived = with_derived(out, np.zeros((4, 8, 2)), [Sample()] * 4)
+    np.testing.assert_allclose(derived["safe_ep"], [0.8, 0.0, 0.0, 0.0])
 
 
 def test_band_switch_picks_the_best_variant_per_baseline_band_by_hand():

@@ -9,10 +9,10 @@ from model.config import WoteConfig
 from model.presets import preset_for
 from model.style import kinematic_style_score
 from model.world import sample_world
-from model.world.expert import STOP_GAP, ego_history, expert_trajectory
+from model.world.expert import REGIMES, STOP_GAP, ego_history, expert_trajectory, host_reference
 from model.world.host import HostEncoder, load_anchors
 from model.world.raster import CENTERLINE, EGO_ID, ROAD, STATIC_OBJECT, WALKWAY, cost_gt, safety_margin, semantic_raster
-from model.world.scene import CAR_HALF, STATIC, Scene, box_distance, collisions
+from model.world.scene import CAR_HALF, CONE_HALF, STATIC, VEHICLE, Scene, box_distance, collisions
 from tests.model.world_fixtures import tiny_resworld, tiny_wote
 
 
@@ -73,7 +73,7 @@ def test_safety_margin_grows_with_speed_and_shrinks_with_aggressiveness():
     assert cons > neut > aggr > 0
     assert safety_margin(12.0, np.array([0.5, 0.5])) > neut
     scene = straight_scene([[15.0, 3.5, 0.0, 2.3, 0.95, 5.0, 1]])
-    cfg = WoteConfig()
+    cfg = WoteConfig(cost_target="styled")  # the ablation whose target follows the scene's style
     areas = [cost_gt(scene, cfg, np.array(s))[0].sum() for s in ((0, 0), (0.5, 0.5), (1, 1))]
     assert areas[0] > areas[1] > areas[2] > 0
 
@@ -94,15 +94,75 @@ def test_semantic_raster_classes_at_hand_picked_cells():
     assert at(0.1, 0.6) == EGO_ID
 
 
-def test_expert_stops_before_a_blocker_and_drives_on_without_it():
-    blocked = straight_scene([[20.0, 0.0, 0.0, *CAR_HALF, 0.0, STATIC]], speed=8.0)
-    free = straight_scene([], speed=8.0)
-    stop = expert_trajectory(blocked, 8, 0.5)
-    go = expert_trajectory(free, 8, 0.5)
-    assert stop[-1, 0] <= 20.0 - CAR_HALF[0] - STOP_GAP + 1e-6
-    assert not collisions(blocked, stop, 0.5).any()
+def lateral(scene: Scene, traj: np.ndarray) -> np.ndarray:
+    """Offsets (T,) of poses from the ego lane's centreline y = k x^2 / 2 (the world's lane_offset)."""
+    return traj[:, 1] - 0.5 * scene.curvature * traj[:, 0] ** 2
+
+
+def test_expert_keeps_its_lane_on_a_free_road():
+    go = expert_trajectory(straight_scene([], speed=8.0), 8, 0.5)
     assert go[-1, 0] > 30.0  # 8 m/s and accelerating for 4 s
     np.testing.assert_allclose(go[:, 1], 0.0)
+
+
+def test_expert_changes_lane_around_a_blocker_when_the_next_lane_is_free():
+    blocked = straight_scene([[20.0, 0.0, 0.0, *CAR_HALF, 0.0, STATIC]], speed=8.0)
+    plan = expert_trajectory(blocked, 8, 0.5)
+    assert abs(lateral(blocked, plan)[-1] - 3.5) < 1e-6  # ends on the left lane's centre
+    assert plan[-1, 0] > 20.0  # drove past the blocker's position instead of stopping before it
+    assert not collisions(blocked, plan, 0.5).any()
+
+
+def test_expert_brakes_behind_a_blocker_when_the_next_lane_is_taken():
+    boxes = [[20.0, 0.0, 0.0, *CAR_HALF, 0.0, STATIC], [4.0, 3.5, 0.0, *CAR_HALF, 8.0, VEHICLE]]  # a car alongside
+    blocked = straight_scene(boxes, speed=8.0)
+    stop = expert_trajectory(blocked, 8, 0.5)
+    np.testing.assert_allclose(lateral(blocked, stop), 0.0)
+    assert stop[-1, 0] <= 20.0 - CAR_HALF[0] - STOP_GAP + 1e-6
+    assert not collisions(blocked, stop, 0.5).any()
+
+
+def test_gap_acceptance_depends_on_style_a_conservative_expert_needs_the_larger_gap():
+    boxes = [[20.0, 0.0, 0.0, *CAR_HALF, 0.0, STATIC], [14.0, 3.5, 0.0, *CAR_HALF, 4.0, VEHICLE]]  # a slow car ahead
+    offsets = {}
+    for name, style in (("conservative", (0.0, 0.0)), ("aggressive", (1.0, 1.0))):
+        scene = straight_scene(boxes, speed=8.0, style=style)
+        offsets[name] = lateral(scene, expert_trajectory(scene, 8, 0.5))[-1]
+    assert abs(offsets["aggressive"] - 3.5) < 1e-6 and abs(offsets["conservative"]) < 1e-6
+
+
+def test_expert_nudges_within_its_lane_around_a_cone_at_the_lane_side():
+    cone = straight_scene([[15.0, -0.9, 0.0, *CONE_HALF, 0.0, STATIC]], speed=8.0)
+    plan = expert_trajectory(cone, 8, 0.5)
+    d = lateral(cone, plan)
+    assert 0.2 < d[-1] <= 0.5 * 3.5 + 1e-6  # moved left, at most onto the lane line
+    assert plan[-1, 0] > 25.0 and not collisions(cone, plan, 0.5).any()
+
+
+def test_a_lane_change_on_a_curved_road_ends_on_the_curved_lane():
+    k = 0.01
+    car = [20.0, 0.5 * k * 400.0, float(np.arctan(k * 20.0)), *CAR_HALF, 0.0, STATIC]
+    scene = Scene(k, 3.5, np.array([0.0, 3.5]), 2.0, np.array([car]), 8.0, np.array([0.5, 0.5]))
+    plan = expert_trajectory(scene, 8, 0.5)
+    assert abs(lateral(scene, plan)[-1] - 3.5) < 1e-6
+    assert not collisions(scene, plan, 0.5).any()
+
+
+def test_regimes_share_scenes_and_differ_only_in_how_often_the_host_is_blind():
+    boxes = [[20.0, 0.0, 0.0, *CAR_HALF, 0.0, STATIC], [4.0, 3.5, 0.0, *CAR_HALF, 8.0, VEHICLE]]  # the expert brakes
+    scene = straight_scene(boxes, speed=8.0)
+    expert = expert_trajectory(scene, 8, 0.5)
+    n, blind = 400, {}
+    for regime, share in REGIMES.items():
+        refs = [host_reference(np.random.default_rng(i), scene, expert, 0.5, share) for i in range(n)]
+        blind[regime] = np.array([r[-1, 0] > 20.0 - CAR_HALF[0] for r in refs])  # drove into the blocker
+        half_width = 4.0 * np.sqrt(share * (1 - share) / n)  # four binomial standard errors
+        assert abs(blind[regime].mean() - share) < half_width, (regime, blind[regime].mean())
+    assert not (blind["navsim"] & ~blind["stress"]).any()  # the same draw decides: navsim's blind are stress's too
+    a = sample_world(np.random.default_rng([5, 1]), WoteConfig(), 8, regime="stress")
+    b = sample_world(np.random.default_rng([5, 1]), WoteConfig(), 8, regime="navsim")
+    np.testing.assert_array_equal(a.expert, b.expert)
+    np.testing.assert_array_equal(a.scene.boxes, b.scene.boxes)
 
 
 def test_kmeans_recovers_well_separated_centres():

@@ -28,7 +28,10 @@ from service.engine import CPU, creatable
 
 log = logging.getLogger("plans.workers")
 STARTUP_FAILURE = 3  # a worker that cannot start exits so (uvicorn's status); the supervisor passes it on
-QUICK_DEATH_S = 10.0  # a worker dying sooner than this after its start is not restarted: it would loop
+QUICK_DEATH_S = 10.0  # a worker dying sooner than this after its start crashed fast: its restart waits
+BACKOFF_S = 0.5  # the wait before restarting after the first fast crash, doubled after each further one
+BACKOFF_MAX_S = 30.0
+MAX_FAST_CRASHES = 5  # this many fast crashes of one slot in a row: it cannot run here, the server stops
 KILL_AFTER_S = 5.0  # past the drain timeout (and uvicorn's grace): a worker still alive is killed
 POLL_S = 0.1
 CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"  # "QUOTA PERIOD" or "max PERIOD"
@@ -79,14 +82,23 @@ def hold_port(host: str, port: int) -> socket.socket:
     return reuse_port_socket(host, port)
 
 
+def backoff(fast_crashes: int) -> float:
+    """The wait before restarting a worker after `fast_crashes` crashes in a row within QUICK_DEATH_S of its start:
+    none after one that had served a while (an OOM kill under load), then BACKOFF_S doubling up to BACKOFF_MAX_S."""
+    return 0.0 if fast_crashes == 0 else min(BACKOFF_MAX_S, BACKOFF_S * 2 ** (fast_crashes - 1))
+
+
 class Supervisor:
-    """Start `count` workers, restart one that dies while serving, pass SIGTERM/SIGINT on, clean up."""
+    """Start `count` workers, restart one that dies (after a backoff when it keeps dying young: a crash loop stops
+    the server), pass SIGTERM/SIGINT on, clean up."""
 
     def __init__(self, count: int, worker_argv: list[str], env: dict[str, str], drain_timeout_s: float) -> None:
         self.count, self.worker_argv, self.env = count, worker_argv, env
         self.stop_by = float("inf")  # when draining: the moment left workers get SIGKILL
         self.drain_timeout_s = drain_timeout_s
         self.procs: dict[int, tuple[subprocess.Popen, float]] = {}  # slot -> (process, start time)
+        self.fast_crashes: dict[int, int] = {}  # slot -> its fast crashes in a row
+        self.restart_at: dict[int, float] = {}  # slot -> when its worker is started again
         self.status = 0
 
     def spawn(self, slot: int) -> None:
@@ -99,6 +111,7 @@ class Supervisor:
         if self.stop_by < float("inf"):
             sig = signal.SIGKILL
         self.stop_by = min(self.stop_by, time.monotonic() + self.drain_timeout_s + KILL_AFTER_S)
+        self.restart_at.clear()  # stopping: no worker waiting for its restart is started
         for proc, _ in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(sig)
@@ -109,18 +122,23 @@ class Supervisor:
             signal.signal(sig, self.forward)
         for slot in range(self.count):
             self.spawn(slot)
-        while self.procs:
+        while self.procs or self.restart_at:
             time.sleep(POLL_S)
             for slot, (proc, started) in list(self.procs.items()):
                 if proc.poll() is not None:
                     self.reap(slot, proc, started)
+            for slot, due in list(self.restart_at.items()):
+                if time.monotonic() >= due:
+                    del self.restart_at[slot]
+                    self.spawn(slot)
             if time.monotonic() > self.stop_by:
                 for proc, _ in self.procs.values():
                     proc.kill()
         return self.status
 
     def reap(self, slot: int, proc: subprocess.Popen, started: float) -> None:
-        """A worker exited: after SIGTERM that is the plan; otherwise restart it, or stop all if it cannot run."""
+        """A worker exited: after SIGTERM that is the plan; otherwise restart it (at once, or after a backoff when it
+        died young), or stop all when it cannot start or has crashed young MAX_FAST_CRASHES times in a row."""
         del self.procs[slot]
         metrics_dir = self.env.get("PROMETHEUS_MULTIPROC_DIR")
         if metrics_dir:  # its live gauges (requests in flight) leave the sums; its counters stay counted
@@ -131,12 +149,37 @@ class Supervisor:
             if code != 0 and not self.status:  # a worker killed by a signal has a negative code
                 self.status = code if code > 0 else 1
             return
-        log.error("worker %d (pid %d) exited with status %d", slot, proc.pid, code)
-        if code == STARTUP_FAILURE or time.monotonic() - started < QUICK_DEATH_S:
-            self.status = STARTUP_FAILURE if code == STARTUP_FAILURE else 1
-            self.forward(signal.SIGTERM, None)
+        if code == STARTUP_FAILURE:  # it said it cannot start (a refused graph, a bad setting): no retry helps
+            log.error("worker %d (pid %d) could not start (status %d): stopping", slot, proc.pid, code)
+            self.give_up(STARTUP_FAILURE)
             return
-        self.spawn(slot)
+        fast = time.monotonic() - started < QUICK_DEATH_S
+        self.fast_crashes[slot] = self.fast_crashes.get(slot, 0) + 1 if fast else 0
+        crashes = self.fast_crashes[slot]
+        if crashes >= MAX_FAST_CRASHES:
+            log.error(
+                "worker %d (pid %d) exited with status %d, %d fast crashes in a row: stopping",
+                slot,
+                proc.pid,
+                code,
+                crashes,
+            )
+            self.give_up(1)
+            return
+        delay = backoff(crashes)
+        log.error(
+            "worker %d (pid %d) exited with status %d; restarting in %.1f s (fast crashes in a row: %d)",
+            slot,
+            proc.pid,
+            code,
+            delay,
+            crashes,
+        )
+        self.restart_at[slot] = time.monotonic() + delay
+
+    def give_up(self, status: int) -> None:
+        self.status = status
+        self.forward(signal.SIGTERM, None)
 
 
 def serve(count: int, host: str, port: int, log_level: str, drain_timeout_s: float, threads_set: bool) -> int:

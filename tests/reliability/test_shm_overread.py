@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from bench import hostile
 from bench import server as bench_server
 from service import codec, kserve
 from service.admission import DecodePool
@@ -193,6 +194,10 @@ def test_a_real_server_refuses_3_gib_of_unknown_inputs_without_growing_and_still
             for answer in (v1, v2):
                 assert answer.status_code == 400 and answer.json()["error"].startswith("inputs.x1: unknown input")
             assert grown < 64 << 20, f"peak RSS grew {grown >> 20} MiB"
+            kind = hostile.shm_overread("wote", "/plans_", "")  # the soak's kind: registers and drops its own object
+            status, body, seconds = asyncio.run(kind.exchange(bench_server.HOST, srv.port, kind.data, 60.0))
+            assert hostile.judge(kind, status, hostile.error_of(body), seconds) is None, (status, body[:300])
+            assert [r["name"] for r in client.get("/v2/systemsharedmemory/status").json()] == ["big"]  # its own: gone
             by_shm = client.post("/v1/models/wote/predict", json={"inputs": refs})
             inline = client.post(
                 "/v1/models/wote/predict",

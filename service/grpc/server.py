@@ -261,7 +261,13 @@ async def start(runtime: Runtime, drain: Drain, budget: Budget | None = None) ->
         return None
     # gRPC's SO_REUSEPORT stays on: `plans-serve --workers N` puts N servers on the port, and the kernel spreads calls
     limit = s.max_body_bytes  # a message past it is RESOURCE_EXHAUSTED from gRPC itself, as HTTP's 413
-    options = [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit)]
+    options = [
+        ("grpc.max_receive_message_length", limit),
+        ("grpc.max_send_message_length", limit),
+        # no bandwidth probing: it grows every stream's flow-control window, so calls not admitted yet would be
+        # buffered megabytes at a time (a read still opens the window to its whole message)
+        ("grpc.http2.bdp_probe", 0),
+    ]
     server = grpc.aio.server(options=options)
     budget = budget or Budget(s.max_connections, s.max_inflight_bytes)
     servicer = SERVICERS[server] = Servicer(runtime, drain, budget)

@@ -34,13 +34,13 @@ class PlanSConfig:
     film_hidden: int = 64  # hidden width of each AdaFiLM MLP
     ego_scale: tuple[float, float, float] = (10.0, 0.5, 2.0)  # typical |e|, so MLP inputs are O(1)
     decoder_hidden: int = 32  # width of the light conv head
-    rule_sigma: float = 1.0  # Gaussian smoothing of rule masks, in cost-grid cells
+    rule_sigma: float = 0.5  # Gaussian smoothing of rule masks, in cost-grid cells (model.eval.rule_fit)
     # the rule cost's configuration space (model.rule); margins and sigma chosen by model.eval.rule_fit on training
     # scenes. Only wote has a rule source; the fields live here because the residual scorer shares model.rule.
     rule_half_length: float = 2.3  # ego half length, m (the world's EGO_HALF): dilation along x
     rule_half_width: float = 0.95  # ego half width, m: dilation along y, plus each channel's margin
     rule_margin_dynamic: float = 0.5  # lateral clearance kept from moving agents, m
-    rule_margin_offroad: float = 0.0  # lateral clearance kept from the road's edge, m
+    rule_margin_offroad: float = 1.5  # lateral clearance kept from the road's edge, m (rule_fit: the grid's edge)
     rule_margin_static: float = 0.5  # lateral clearance kept from static obstacles, m
     rule_lane_half_width: float = 1.75  # drivability corridor: within this of the route centreline, m
     rule_cell_m: float = 0.25  # the rule dilates on a grid of cells of about this size, then averages to the grid

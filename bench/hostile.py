@@ -14,10 +14,12 @@ import asyncio
 import itertools
 import json
 import os
+import socket
 import struct
 import threading
 import time
 from collections import Counter
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +35,9 @@ TRUE = ("1", "true", "t", "yes", "y", "on")  # what pydantic reads as true for P
 JSON_ITEMS = codec.JSON_MAX_ITEMS + 1  # one value over what the service parses: refused from the bytes (413)
 DEPTH = 200_000  # far past the JSON parser's recursion limit
 STALL_BYTES = 64 << 10  # what a stalled upload sends of its body before it stops
+ASSET = "/docs/assets/swagger-ui-bundle.js"  # 1.5 MB answered from memory without a token: a cheap large answer
+PIPELINED = 8  # copies of it a slow reader asks for at once: more than loopback's socket buffers hold (~3 MB)
+Exchange = Callable[[str, int, bytes, float], Awaitable[tuple[int, bytes, float]]]
 
 
 @dataclass(frozen=True)
@@ -45,6 +50,7 @@ class Kind:
     status: int
     text: str  # the error message must contain it (it names the field or the setting)
     within_s: tuple[float, float] | None = None  # the answer must come this long after the connection opened
+    exchange: Exchange | None = None  # how it is sent and read, when not `exchange` (send, read until closed)
 
 
 @dataclass(frozen=True)
@@ -153,6 +159,7 @@ def kinds(
             (timeout_s - 0.5, timeout_s + 5.0),  # the issue's bound: closed within PLANS_BODY_TIMEOUT_S + 5 s
         ),
     ]
+    out += connection_kinds(env)
     if setting(env, "shared_memory").lower() not in TRUE:
         return out, ["shm-foreign-key, shm-absent-object: skipped, the server has shared memory off"]
     prefix = setting(env, "shm_key_prefix")
@@ -168,6 +175,104 @@ def kinds(
             Kind(name, what, head("POST", path, codec.JSON, len(body), extra) + body, 403, "may not be registered")
         )
     return out, []
+
+
+# -- connection-level kinds (issue 22): what a client does with the connection rather than the body ----------------
+def connection_kinds(env: dict[str, str]) -> list[Kind]:
+    """A header flood (no token), a connection that sends nothing, and a reader that never takes its answers."""
+    flood = 16 * int(setting(env, "max_header_bytes"))
+    idle_s, send_s = float(setting(env, "idle_timeout_s")), float(setting(env, "send_timeout_s"))
+    gets = f"GET {ASSET} HTTP/1.1\r\nHost: plans\r\n\r\n".encode() * PIPELINED
+    return [
+        Kind(
+            "header-flood",
+            f"{flood} bytes of 1 KiB headers on a probe route, no token",
+            header_flood("/v2/health/ready", flood),
+            431,
+            "PLANS_MAX_HEADER",
+            exchange=keeping_answer,
+        ),
+        Kind("idle-connection", "a connection that sends nothing", b"", 0, "", (idle_s - 0.5, idle_s + 5.0)),
+        Kind(
+            "slow-reader",
+            f"{PIPELINED} pipelined GETs of {ASSET}, nothing read for PLANS_SEND_TIMEOUT_S + 2 s",
+            gets,
+            200,
+            "cut by the server",
+            exchange=slow_reader(send_s + 2.0),
+        ),
+    ]
+
+
+def header_flood(path: str, total: int) -> bytes:
+    """A GET of `path` whose headers run to `total` bytes, 1 KiB each."""
+    line = b"X-Flood: " + b"f" * 1013 + b"\r\n"
+    return f"GET {path} HTTP/1.1\r\nHost: plans\r\n".encode() + line * (total // len(line)) + b"\r\n"
+
+
+async def raw_exchange(
+    host: str, port: int, data: bytes, timeout_s: float, rcvbuf: int = 0, unread_s: float = 0.0
+) -> tuple[bytes, bool]:
+    """Send `data`, read nothing for `unread_s`, then read until closed: (what arrived, whether it ended in a
+    reset). A reset loses nothing read before it, unlike a stream reader's (a server that refuses mid-flood
+    answers, then closes with the flood unread, which resets)."""
+    loop = asyncio.get_running_loop()
+    sock = socket.socket()
+    sock.setblocking(False)
+    if rcvbuf:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    chunks, reset = [], False
+    try:
+        async with asyncio.timeout(timeout_s):
+            await loop.sock_connect(sock, (host, port))
+            try:
+                await loop.sock_sendall(sock, data)
+            except (BrokenPipeError, ConnectionResetError):
+                pass  # refused and closed before all was sent: the answer is there
+            await asyncio.sleep(unread_s)
+            while chunk := await loop.sock_recv(sock, 1 << 20):
+                chunks.append(chunk)
+    except ConnectionResetError:
+        reset = True
+    finally:
+        sock.close()
+    return b"".join(chunks), reset
+
+
+async def keeping_answer(host: str, port: int, data: bytes, timeout_s: float) -> tuple[int, bytes, float]:
+    """`exchange`, keeping an answer that a reset follows."""
+    start = time.perf_counter()
+    try:
+        raw, _ = await raw_exchange(host, port, data, timeout_s)
+    except (TimeoutError, OSError):
+        return 0, b"", time.perf_counter() - start
+    return (*status_and_body(raw), time.perf_counter() - start)
+
+
+def slow_reader(unread_s: float) -> Exchange:
+    """A client with a 4 KiB receive buffer that reads nothing for `unread_s`, then everything: its `error` says
+    whether the server cut the answers short (its send deadline) or they all came."""
+
+    async def run(host: str, port: int, data: bytes, timeout_s: float) -> tuple[int, bytes, float]:
+        start = time.perf_counter()
+        try:
+            raw, reset = await raw_exchange(host, port, data, timeout_s, rcvbuf=4096, unread_s=unread_s)
+        except (TimeoutError, OSError):
+            return 0, b"", time.perf_counter() - start
+        status, _ = status_and_body(raw)
+        heads = raw.count(b"HTTP/1.1 200 ")
+        seen = f"{heads} of {PIPELINED} answers began" + (", then a reset" if reset else "")
+        verdict = f"cut by the server: {seen}" if reset or heads < PIPELINED else f"not cut: {seen}"
+        return status, json.dumps({"error": verdict}).encode(), time.perf_counter() - start
+
+    return run
+
+
+def status_and_body(raw: bytes) -> tuple[int, bytes]:
+    """The status of the first answer in `raw` (0: none) and what follows its head."""
+    top, _, body = raw.partition(b"\r\n\r\n")
+    code = top.split(b" ", 2)[1] if top.startswith(b"HTTP/1.1 ") else b""
+    return int(code) if code.isdigit() else 0, body
 
 
 def judge(kind: Kind, status: int, error: str, elapsed_s: float) -> str | None:
@@ -199,9 +304,7 @@ async def exchange(host: str, port: int, data: bytes, timeout_s: float) -> tuple
                 writer.close()
     except (TimeoutError, OSError):
         return 0, b"", time.perf_counter() - start
-    top, _, body = raw.partition(b"\r\n\r\n")
-    code = top.split(b" ", 2)[1] if top.startswith(b"HTTP/1.1 ") else b""
-    return int(code) if code.isdigit() else 0, body, time.perf_counter() - start
+    return (*status_and_body(raw), time.perf_counter() - start)
 
 
 def error_of(body: bytes) -> str:
@@ -245,7 +348,8 @@ class Mix:
         self.skipped: list[str] = []
         if share > 0:  # share 0: a Mix that sends nothing, so that the soak has one code path
             self.kinds, self.skipped = kinds(feeds, model, env, bomb_bytes, "/" + self.foreign.name)
-        self.answer_s = float(setting(env, "body_timeout_s")) + 15.0  # the slowest kind's bound, with room
+        deadlines = ("body_timeout_s", "idle_timeout_s", "send_timeout_s")
+        self.answer_s = max(float(setting(env, d)) for d in deadlines) + 17.0  # the slowest kind's bound, with room
         self.records: list[Record] = []
         self.sent: Counter[int] = Counter()  # per slice
         self.metrics_failures = 0
@@ -311,7 +415,7 @@ class Mix:
             await asyncio.wait(pending, timeout=self.answer_s)
 
     async def _one(self, index: int, kind: Kind) -> None:
-        status, body, seconds = await exchange(self.host, self.port, kind.data, self.answer_s)
+        status, body, seconds = await (kind.exchange or exchange)(self.host, self.port, kind.data, self.answer_s)
         bad = judge(kind, status, error_of(body), seconds)
         self.records.append(Record(index, kind.name, status, seconds * 1e3, bad))
 

@@ -124,6 +124,8 @@ def service_env(opts: Options) -> dict[str, str]:
     env = {**opts.service_env, "PLANS_MAX_BATCH_SIZE": str(max(opts.max_batch_size, opts.request_batch))}
     if opts.hostile_share > 0:
         env.setdefault("PLANS_BODY_TIMEOUT_S", f"{opts.body_timeout_s:g}")
+        for deadline in ("PLANS_IDLE_TIMEOUT_S", "PLANS_SEND_TIMEOUT_S"):  # idle sockets and slow readers end soon
+            env.setdefault(deadline, f"{opts.body_timeout_s:g}")
     return env
 
 

@@ -111,7 +111,14 @@ def bounded_protocol(limits: Limits, base: type = HttpToolsProtocol) -> type:
 
         # -- the request line and headers ----------------------------------------------------------------
         def data_received(self, data: bytes) -> None:
-            view = memoryview(data)
+            if not self._in_head or len(data) <= limits.max_header_bytes - self._head_bytes:  # the usual reads
+                self._head_bytes += len(data) if self._in_head else 0
+                super().data_received(data)
+            else:
+                self._feed_bounded(memoryview(data))
+
+        def _feed_bounded(self, view: memoryview) -> None:
+            """Past the room left for the headers, feed them only up to it: the parser never keeps more."""
             while view and not self.transport.is_closing():
                 if not self._in_head:  # a body: admission and the routes bound it
                     super().data_received(view)

@@ -160,8 +160,9 @@ def kinds(
         ),
     ]
     out += connection_kinds(env)
+    out += grpc_kinds(model, env, bomb_bytes)
     if setting(env, "shared_memory").lower() not in TRUE:
-        return out, ["shm-foreign-key, shm-absent-object: skipped, the server has shared memory off"]
+        return out, ["shm-foreign-key, shm-absent-object, shm-over-read: skipped, the server has shared memory off"]
     prefix = setting(env, "shm_key_prefix")
     token = env.get("PLANS_SHM_TOKEN")
     extra = f"Plans-Shm-Token: {token}\r\n" if token else ""
@@ -174,7 +175,66 @@ def kinds(
         out.append(
             Kind(name, what, head("POST", path, codec.JSON, len(body), extra) + body, 403, "may not be registered")
         )
+    out.append(shm_overread(model, prefix, extra))
     return out, []
+
+
+# -- shared-memory over-read (issue 22): a small body naming huge ranges of a registered sparse object -------------
+OVERREAD_INPUTS, GIB = ("x1", "x2", "x3"), 1 << 30
+_overreads = itertools.count()  # a region and an object of its own per exchange: several may be in flight
+
+
+def overread_body(region: str) -> bytes:
+    """A v1 JSON body of about 250 bytes naming three unknown inputs of 1 GiB each, back to back in `region`."""
+    inputs = {
+        n: {"dtype": "uint8", "shape": [GIB], "shm": region, "offset": i * GIB} for i, n in enumerate(OVERREAD_INPUTS)
+    }
+    return json.dumps({"inputs": inputs}).encode()
+
+
+def shm_overread(model: str, prefix: str, extra: str) -> Kind:
+    """Register a sparse 3 GiB object (no page written), send `overread_body` naming it, unregister, unlink: the
+    answer must be the 400 for the first unknown input, given before any byte is read."""
+    predict = f"/v1/models/{model}/predict"
+    register = "/v2/systemsharedmemory/region/{}/{}"
+
+    async def run(host: str, port: int, data: bytes, timeout_s: float) -> tuple[int, bytes, float]:
+        n = next(_overreads)
+        region, key = f"bench-overread-{os.getpid()}-{n}", f"{prefix}bench_overread_{os.getpid()}_{n}"
+        path = SHM_DIR / key.lstrip("/")
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.ftruncate(fd, len(OVERREAD_INPUTS) * GIB)
+        finally:
+            os.close(fd)
+        try:
+            body = json.dumps({"key": key, "byte_size": len(OVERREAD_INPUTS) * GIB}).encode()
+            status, answer, seconds = await exchange(
+                host,
+                port,
+                head("POST", register.format(region, "register"), codec.JSON, len(body), extra) + body,
+                timeout_s,
+            )
+            if status == 200:
+                status, answer, seconds = await exchange(
+                    host, port, post(predict, codec.JSON, overread_body(region)), timeout_s
+                )
+                await exchange(
+                    host, port, head("POST", register.format(region, "unregister"), codec.JSON, 0, extra), timeout_s
+                )
+            return status, answer, seconds
+        finally:
+            path.unlink(missing_ok=True)
+
+    what = f"{len(OVERREAD_INPUTS)} unknown 1 GiB inputs over a registered sparse object, in a 250-byte body"
+    return Kind(
+        "shm-over-read",
+        what,
+        post(predict, codec.JSON, overread_body("REGION")),
+        400,
+        "inputs.x1: unknown input",
+        exchange=run,
+    )
 
 
 # -- connection-level kinds (issue 22): what a client does with the connection rather than the body ----------------
@@ -471,3 +531,113 @@ def markdown(rows: list[dict]) -> str:
 def foreign_path(pid: int) -> Path:
     """Where a Mix of process `pid` keeps its foreign shared-memory object (the tests check it is gone)."""
     return SHM_DIR / f"bench_foreign_{pid}"
+
+
+# -- gRPC kinds (issue 22): ModelInfer bombs and a flood, on the server's gRPC port ---------------------------------
+GRPC_INFER = "/inference.GRPCInferenceService/ModelInfer"
+GRPC_STATUS = {"OK": 200, "INVALID_ARGUMENT": 400, "NOT_FOUND": 404, "RESOURCE_EXHAUSTED": 413, "UNAVAILABLE": 503}
+GRPC_FLOOD_CALLS = 16  # concurrent calls in one flood: several times the two messages the server reads at once
+
+
+def pb_field(number: int, payload: bytes) -> bytes:
+    """A length-delimited protobuf field (payloads here stay under 2**63)."""
+    return pb_varint(number << 3 | 2) + pb_varint(len(payload)) + payload
+
+
+def pb_varint(value: int) -> bytes:
+    out = bytearray()
+    while value >= 0x80:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    return bytes([*out, value])
+
+
+def grpc_field_bomb(size: int) -> bytes:
+    """`size` bytes of ModelInferRequest made of 2-byte fields (empty model names): one field per 2 bytes sent."""
+    return b"\x0a\x00" * (size // 2)
+
+
+def grpc_typed_bomb(model: str, values: int) -> bytes:
+    """One INT64 input of `values` zeros as packed int64_contents: one byte sent per value."""
+    head = pb_field(1, b"bev") + pb_field(2, b"INT64") + pb_field(3, pb_varint(values))
+    return pb_field(1, model.encode()) + pb_field(5, head + pb_field(5, pb_field(3, bytes(values))))
+
+
+def grpc_unserved(model: str, size: int) -> bytes:
+    """A `size`-byte raw tensor for a model the server does not serve: read whole, then NOT_FOUND."""
+    return pb_field(1, f"{model}-not-served".encode()) + pb_field(7, bytes(size))
+
+
+async def grpc_calls(address: str, message: bytes, calls: int, timeout_s: float) -> list[tuple[str, str]]:
+    """`calls` concurrent ModelInfer calls of the serialized `message` on one channel: (code, details) of each."""
+    import grpc  # here: only the gRPC kinds need it
+
+    options = [("grpc.max_send_message_length", -1), ("grpc.max_receive_message_length", -1)]
+    async with grpc.aio.insecure_channel(address, options=options) as channel:
+        method = channel.unary_unary(GRPC_INFER)
+
+        async def one() -> tuple[str, str]:
+            try:
+                await method(message, timeout=timeout_s)
+                return "OK", ""
+            except grpc.aio.AioRpcError as exc:
+                return exc.code().name, exc.details() or ""
+
+        return list(await asyncio.gather(*(one() for _ in range(calls))))
+
+
+def grpc_exchange(port: int, message: bytes, calls: int = 1, refused: str = "") -> Exchange:
+    """Send `message` in `calls` concurrent calls to gRPC `port` (the host is the HTTP one). The answer judged is
+    the HTTP status of the first call's code (GRPC_STATUS) and its details; in a flood, a call refused UNAVAILABLE
+    naming `refused` is as expected too, and the first call answered otherwise is the one judged."""
+
+    async def send(host: str, _: int, data: bytes, timeout_s: float) -> tuple[int, bytes, float]:
+        start = time.perf_counter()
+        try:
+            answers = await grpc_calls(f"{host}:{port}", message, calls, timeout_s)
+        except Exception as exc:  # the channel itself failed: no answer
+            return 0, repr(exc).encode(), time.perf_counter() - start
+        judged = [a for a in answers if not (refused and a[0] == "UNAVAILABLE" and refused in a[1])] or answers
+        code, text = judged[0]
+        return GRPC_STATUS.get(code, 0), json.dumps({"error": text}).encode(), time.perf_counter() - start
+
+    return send
+
+
+def grpc_kinds(model: str, env: dict[str, str], bomb_bytes: int) -> list[Kind]:
+    """The gRPC kinds, when `env` names the server's gRPC port (PLANS_GRPC_PORT; none when it is 0 or unnamed).
+
+    A field bomb and a typed-contents bomb (each refused from its bytes, before protobuf parses it), and a flood:
+    GRPC_FLOOD_CALLS concurrent calls of `bomb_bytes` for a model not served, each NOT_FOUND once read or
+    UNAVAILABLE naming the budget; its messages are dropped once read, so the valid traffic keeps its room."""
+    port = int(env.get("PLANS_GRPC_PORT", "0"))
+    if port == 0:
+        return []
+    values = codec.JSON_MAX_ITEMS + 1  # one typed value over the bound
+    flood = grpc_exchange(port, grpc_unserved(model, bomb_bytes), GRPC_FLOOD_CALLS, "PLANS_MAX_INFLIGHT_BYTES")
+    return [
+        Kind(
+            "grpc-field-bomb",
+            f"ModelInfer of {bomb_bytes // 2} 2-byte fields",
+            b"",
+            400,
+            "protobuf fields",
+            exchange=grpc_exchange(port, grpc_field_bomb(bomb_bytes)),
+        ),
+        Kind(
+            "grpc-typed-bomb",
+            f"{values} int64_contents zeros",
+            b"",
+            413,
+            "int64_contents",
+            exchange=grpc_exchange(port, grpc_typed_bomb(model, values)),
+        ),
+        Kind(
+            "grpc-flood",
+            f"{GRPC_FLOOD_CALLS} concurrent {bomb_bytes}-byte calls",
+            b"",
+            404,
+            "not-served",
+            exchange=flood,
+        ),
+    ]

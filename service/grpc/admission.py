@@ -26,7 +26,8 @@ class Intake:
 
     def __init__(self, budget: Budget, max_bytes: int, timeout_s: float) -> None:
         self.budget, self.max_bytes, self.timeout_s = budget, max_bytes, timeout_s
-        self._slots = asyncio.Semaphore(READ_SLOTS)
+        # no more reads at once than the budget has room for: one read never refuses another merely by reserving
+        self._slots = asyncio.Semaphore(max(1, min(READ_SLOTS, budget.max_bytes // max_bytes)))
 
     @asynccontextmanager
     async def message(self, read: Callable[[], Awaitable[bytes]]) -> AsyncIterator[bytes]:

@@ -160,8 +160,7 @@ def raw_message(size: int) -> bytes:
 def big(tiny):
     """A server in this process taking messages up to 64 MiB: (gRPC address, its event loop)."""
     with serve_both(tiny, models=["wote"], max_body_bytes=64 * MIB) as (_, addr):
-        servicer = next(s for s in list(SERVICERS.values()) if s.runtime.settings.grpc_port == port_of(addr))
-        yield addr, servicer.runtime.models["wote"].batcher._loop  # the loop the app (and gRPC) runs on
+        yield addr, servicer_of(addr).runtime.models["wote"].batcher._loop  # the loop the app (and gRPC) runs on
 
 
 @pytest.mark.parametrize(
@@ -174,18 +173,21 @@ def big(tiny):
     ids=["64MiB-of-2-byte-fields", "an-input-of-2-byte-fields", "60M-int64-zeros"],
 )
 def test_a_bomb_is_refused_naming_the_field_without_stalling_or_ballooning(big, tmp_path, message, code, names):
-    """The loop stalls no more (+100 ms) than for a plain message of the same size, measured just before: grpcio
-    itself copies a message into bytes on the loop (about 0.4 s for 63 MiB on this busy machine), the bounds add
-    nothing that grows with the fields. Peak RSS grows by at most 3x the message."""
+    """The loop stalls no more (1.5x + 100 ms) than for a plain message of the same size, measured just before:
+    grpcio itself copies a message into bytes on the loop (about 0.4 s for 63 MiB on this busy machine), the bounds
+    add nothing that grows with the fields (89 s before them). Peak RSS grows by at most 3x the message."""
     addr, loop = big
-    with LoopLag(loop) as baseline:
-        ((plain, _, _),) = Calls(addr, raw_message(len(message)), tmp_path).wait()
+    plain, base = [], 0.0
+    for _ in range(2):  # the worst of two: this machine is shared
+        with LoopLag(loop) as baseline:
+            plain += [code for code, _, _ in Calls(addr, raw_message(len(message)), tmp_path).wait()]
+        base = max(base, baseline.worst)
     before = reset_peak_rss(os.getpid())
     with LoopLag(loop) as lag:
         ((got, text, seconds),) = Calls(addr, message, tmp_path).wait()
     growth = peak_rss(os.getpid()) - before
-    assert plain == "NOT_FOUND" and got == code and names in text, (plain, got, text)
-    assert lag.worst < baseline.worst + 0.1, f"loop stalled {lag.worst * 1e3:.0f} ms, {baseline.worst * 1e3:.0f} plain"
+    assert plain == ["NOT_FOUND"] * 2 and got == code and names in text, (plain, got, text)
+    assert lag.worst < 1.5 * base + 0.1, f"loop stalled {lag.worst * 1e3:.0f} ms, {base * 1e3:.0f} for a plain one"
     assert seconds < 5, f"answered after {seconds:.1f} s"  # 89 s before the bounds
     assert growth <= 3 * len(message), f"peak RSS grew {growth / MIB:.0f} MiB for a {len(message) / MIB:.0f} MiB call"
 
@@ -236,9 +238,15 @@ def port_of(addr: str) -> int:
     return int(addr.rsplit(":", 1)[1])
 
 
+def servicer_of(grpc_addr: str):
+    """The servicer of the running server in this process on `grpc_addr` (a stopped one may linger on its port)."""
+    port = port_of(grpc_addr)
+    return next(s for s in list(SERVICERS.values()) if s.runtime.settings.grpc_port == port and not s.stopping)
+
+
 def budget_of(grpc_addr: str):
     """The admission budget of the server in this process listening on `grpc_addr`."""
-    return next(s.intake.budget for s in list(SERVICERS.values()) if s.runtime.settings.grpc_port == port_of(grpc_addr))
+    return servicer_of(grpc_addr).intake.budget
 
 
 def wait_until(condition, timeout_s: float = 60) -> None:

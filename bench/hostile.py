@@ -160,6 +160,7 @@ def kinds(
         ),
     ]
     out += connection_kinds(env)
+    out += grpc_kinds(model, env, bomb_bytes)
     if setting(env, "shared_memory").lower() not in TRUE:
         return out, ["shm-foreign-key, shm-absent-object, shm-over-read: skipped, the server has shared memory off"]
     prefix = setting(env, "shm_key_prefix")
@@ -530,3 +531,113 @@ def markdown(rows: list[dict]) -> str:
 def foreign_path(pid: int) -> Path:
     """Where a Mix of process `pid` keeps its foreign shared-memory object (the tests check it is gone)."""
     return SHM_DIR / f"bench_foreign_{pid}"
+
+
+# -- gRPC kinds (issue 22): ModelInfer bombs and a flood, on the server's gRPC port ---------------------------------
+GRPC_INFER = "/inference.GRPCInferenceService/ModelInfer"
+GRPC_STATUS = {"OK": 200, "INVALID_ARGUMENT": 400, "NOT_FOUND": 404, "RESOURCE_EXHAUSTED": 413, "UNAVAILABLE": 503}
+GRPC_FLOOD_CALLS = 16  # concurrent calls in one flood: several times the two messages the server reads at once
+
+
+def pb_field(number: int, payload: bytes) -> bytes:
+    """A length-delimited protobuf field (payloads here stay under 2**63)."""
+    return pb_varint(number << 3 | 2) + pb_varint(len(payload)) + payload
+
+
+def pb_varint(value: int) -> bytes:
+    out = bytearray()
+    while value >= 0x80:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    return bytes([*out, value])
+
+
+def grpc_field_bomb(size: int) -> bytes:
+    """`size` bytes of ModelInferRequest made of 2-byte fields (empty model names): one field per 2 bytes sent."""
+    return b"\x0a\x00" * (size // 2)
+
+
+def grpc_typed_bomb(model: str, values: int) -> bytes:
+    """One INT64 input of `values` zeros as packed int64_contents: one byte sent per value."""
+    head = pb_field(1, b"bev") + pb_field(2, b"INT64") + pb_field(3, pb_varint(values))
+    return pb_field(1, model.encode()) + pb_field(5, head + pb_field(5, pb_field(3, bytes(values))))
+
+
+def grpc_unserved(model: str, size: int) -> bytes:
+    """A `size`-byte raw tensor for a model the server does not serve: read whole, then NOT_FOUND."""
+    return pb_field(1, f"{model}-not-served".encode()) + pb_field(7, bytes(size))
+
+
+async def grpc_calls(address: str, message: bytes, calls: int, timeout_s: float) -> list[tuple[str, str]]:
+    """`calls` concurrent ModelInfer calls of the serialized `message` on one channel: (code, details) of each."""
+    import grpc  # here: only the gRPC kinds need it
+
+    options = [("grpc.max_send_message_length", -1), ("grpc.max_receive_message_length", -1)]
+    async with grpc.aio.insecure_channel(address, options=options) as channel:
+        method = channel.unary_unary(GRPC_INFER)
+
+        async def one() -> tuple[str, str]:
+            try:
+                await method(message, timeout=timeout_s)
+                return "OK", ""
+            except grpc.aio.AioRpcError as exc:
+                return exc.code().name, exc.details() or ""
+
+        return list(await asyncio.gather(*(one() for _ in range(calls))))
+
+
+def grpc_exchange(port: int, message: bytes, calls: int = 1, refused: str = "") -> Exchange:
+    """Send `message` in `calls` concurrent calls to gRPC `port` (the host is the HTTP one). The answer judged is
+    the HTTP status of the first call's code (GRPC_STATUS) and its details; in a flood, a call refused UNAVAILABLE
+    naming `refused` is as expected too, and the first call answered otherwise is the one judged."""
+
+    async def send(host: str, _: int, data: bytes, timeout_s: float) -> tuple[int, bytes, float]:
+        start = time.perf_counter()
+        try:
+            answers = await grpc_calls(f"{host}:{port}", message, calls, timeout_s)
+        except Exception as exc:  # the channel itself failed: no answer
+            return 0, repr(exc).encode(), time.perf_counter() - start
+        judged = [a for a in answers if not (refused and a[0] == "UNAVAILABLE" and refused in a[1])] or answers
+        code, text = judged[0]
+        return GRPC_STATUS.get(code, 0), json.dumps({"error": text}).encode(), time.perf_counter() - start
+
+    return send
+
+
+def grpc_kinds(model: str, env: dict[str, str], bomb_bytes: int) -> list[Kind]:
+    """The gRPC kinds, when `env` names the server's gRPC port (PLANS_GRPC_PORT; none when it is 0 or unnamed).
+
+    A field bomb and a typed-contents bomb (each refused from its bytes, before protobuf parses it), and a flood:
+    GRPC_FLOOD_CALLS concurrent calls of `bomb_bytes` for a model not served, each NOT_FOUND once read or
+    UNAVAILABLE naming the budget; its messages are dropped once read, so the valid traffic keeps its room."""
+    port = int(env.get("PLANS_GRPC_PORT", "0"))
+    if port == 0:
+        return []
+    values = codec.JSON_MAX_ITEMS + 1  # one typed value over the bound
+    flood = grpc_exchange(port, grpc_unserved(model, bomb_bytes), GRPC_FLOOD_CALLS, "PLANS_MAX_INFLIGHT_BYTES")
+    return [
+        Kind(
+            "grpc-field-bomb",
+            f"ModelInfer of {bomb_bytes // 2} 2-byte fields",
+            b"",
+            400,
+            "protobuf fields",
+            exchange=grpc_exchange(port, grpc_field_bomb(bomb_bytes)),
+        ),
+        Kind(
+            "grpc-typed-bomb",
+            f"{values} int64_contents zeros",
+            b"",
+            413,
+            "int64_contents",
+            exchange=grpc_exchange(port, grpc_typed_bomb(model, values)),
+        ),
+        Kind(
+            "grpc-flood",
+            f"{GRPC_FLOOD_CALLS} concurrent {bomb_bytes}-byte calls",
+            b"",
+            404,
+            "not-served",
+            exchange=flood,
+        ),
+    ]

@@ -87,6 +87,7 @@ def check_flat(tiny, tmp_path, cycles: int) -> None:
         time.sleep(0.5)  # the last connections' sockets closed
         after = descriptors(pids)
     grown = [a - w for a, w in zip(after, warm, strict=True)]
+    print(f"{cycles} cycles: descriptors per worker {warm} -> {after}")  # the figure, with -s
     assert all(g <= SLACK for g in grown), f"descriptors per worker {warm} -> {after} over {cycles} cycles"
 
 

@@ -146,7 +146,11 @@ class Supervisor:
                 path.unlink(missing_ok=True)
         code = proc.returncode
         if self.stop_by < float("inf"):
-            if code != 0 and not self.status:  # a worker killed by a signal has a negative code
+            # Killed by our SIGTERM (-15): it came before the worker's server had taken over the signal (still
+            # importing or loading, not listening: on a busy machine the first worker may be ready seconds before
+            # the second) or after it had drained, so no request was cut: it stopped as asked, as one that drained.
+            if code not in (0, -signal.SIGTERM) and not self.status:  # killed by another signal: negative
+                self.status = code if code > 0 else 1
                 self.status = code if code > 0 else 1
             return
         if code == STARTUP_FAILURE:  # it said it cannot start (a refused graph, a bad setting): no retry helps

@@ -8,10 +8,10 @@ scored with the driving metrics (model.eval.driving), and a combination scores t
 lambda. model.eval.calibrate fits the deployed scale and offset of c later; the sweep reaches far enough to stand
 in for the offset (see LAMBDAS), and --calibrate fits both for each combination instead (about 3 s each).
 
-The combinations are ranked by mean score, and many of them differ by less than a few hundred scenes can tell
-apart. The one chosen is the one-standard-error rule's: among the combinations whose mean lies within one
-standard error (of the per-scene difference) of the best, the one with the least total margin. Write the chosen
-values into model.config's defaults by hand (the CLI prints them)."""
+The combination with the best mean score is chosen. Many differ from it by less than a few hundred scenes can tell
+apart, so the table marks those within one standard error (of the per-scene difference) of the best, and also
+gives the one-standard-error rule's pick, the least total margin among them: a more conservative choice to weigh
+with more scenes. Write the chosen values into model.config's defaults by hand (the CLI prints them)."""
 
 from __future__ import annotations
 
@@ -183,10 +183,11 @@ def main(argv: list[str] | None = None) -> None:
     cfg = WoteConfig()
     data = collect(cfg, args.scenes, args.seed, args.regime, args.batch_size)
     rows, refs = fit(data, cfg, args.calibrate), reference_rows(data)
-    pick = one_se_choice(rows)
+    pick = rows[0]
     chosen = {f: pick[f] for f in (*MARGIN_FIELDS, "rule_sigma")}
     cost = channel_costs(data.semantic, data.anchors, dataclasses.replace(cfg, **chosen)).sum(dim=1)
-    refs["chosen (one-SE rule)"] = pick
+    least = one_se_choice(rows)
+    refs[f"one-SE rule: {' '.join(f'{least[f]:g}' for f in (*MARGIN_FIELDS, 'rule_sigma'))}"] = least
     refs[f"chosen, {'raw' if args.calibrate else 'calibrated'} c"] = score_combination(data, cost, not args.calibrate)
     print(
         f"{args.scenes} training scenes (split {TRAIN_SPLIT}, seed {args.seed}, regime {args.regime}), "

@@ -23,33 +23,30 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/* \
     && python3 -m venv "$VIRTUAL_ENV"
 
-# ---- export: torch (its CPU build; no GPU is needed to export) writes models/<preset>/<graph>.onnx
+# ---- export: `pip install '.[train]'` (torch's CPU build: no GPU is needed to export) writes models/<preset>/<graph>.onnx
 FROM base AS export
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 WORKDIR /src
+# the project's own metadata first, then its sources: a change to model/ or export/ does not reinstall the
+# dependencies. The pin torch==2.13.0 matches TORCH_INDEX's 2.13.0+cpu too, which pip prefers (a local version)
 COPY pyproject.toml README.md ./
-COPY deploy/runtime_requirements.py deploy/
-RUN python3 deploy/runtime_requirements.py pyproject.toml torch > torch.txt \
-    && pip install --index-url "$TORCH_INDEX" -r torch.txt
-# only what the export imports, so that a change to service/ does not redo the export
+RUN pip install --extra-index-url "$TORCH_INDEX" "./[train]"
 COPY model/ model/
 COPY export/ export/
-RUN pip install .
+RUN pip install --no-deps --force-reinstall .
 COPY weights/ weights/
 RUN plans-export --weights-dir weights --out models
 
-# ---- runtime: the service and its pinned dependencies, no torch
+# ---- runtime: `pip install .`, the service and the dependencies pyproject.toml gives it: no extra, no torch
 FROM base AS runtime
 ARG PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider
 WORKDIR /opt/plans
 COPY pyproject.toml README.md /tmp/src/
-COPY deploy/runtime_requirements.py /tmp/src/deploy/
-RUN python3 /tmp/src/deploy/runtime_requirements.py /tmp/src/pyproject.toml > /tmp/src/requirements.txt \
-    && pip install -r /tmp/src/requirements.txt
+RUN pip install /tmp/src
 COPY service/ /tmp/src/service/
 # the service reads the contract, checks graph files against the manifest and shares the CLI help (no torch)
 COPY model/__init__.py model/contract.py model/manifest.py model/cli.py /tmp/src/model/
-RUN pip install --no-deps /tmp/src && rm -rf /tmp/src \
+RUN pip install --no-deps --force-reinstall /tmp/src && rm -rf /tmp/src \
     && useradd --system --uid 10001 --user-group --no-create-home --shell /usr/sbin/nologin plans
 COPY --from=export /src/models/ /opt/plans/models/
 ENV PLANS_MODEL_DIR=/opt/plans/models \

@@ -2,13 +2,15 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+# what make test needs: training and export (torch), the test tools, and Ray for tests/deploy/test_ray.py
+EXTRAS := train,test,ray
 
-.PHONY: run test lint grpc-stubs test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak bench-checks
+.PHONY: run test lint typecheck grpc-stubs test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak bench-checks
 
 $(VENV): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[$(EXTRAS)]'
 	touch $(VENV)
 
 run: $(VENV)
@@ -22,6 +24,10 @@ test: $(VENV) lint
 lint: $(VENV)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+# mypy over service/ and model/contract.py ([tool.mypy] in pyproject.toml)
+typecheck: $(VENV)
+	$(BIN)/mypy
 
 # service/grpc/descriptor.py from service/grpc/inference.proto (a test fails while it is stale)
 grpc-stubs: $(VENV)
@@ -37,7 +43,7 @@ fuzz: $(VENV)
 # Benchmarks (bench/, docs/bench.md): minutes each, not part of `make test`; results go to bench/results/.
 bench-deps: $(VENV)
 	@command -v wrk >/dev/null || { apt-get update -qq && apt-get install -y -qq wrk; }
-	@test -x $(BIN)/py-spy || $(BIN)/pip install --quiet -e '.[test,bench]'
+	@test -x $(BIN)/py-spy || $(BIN)/pip install --quiet -e '.[$(EXTRAS),bench]'
 
 bench-latency: $(VENV)
 	$(BIN)/plans-bench latency

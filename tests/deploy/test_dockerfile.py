@@ -16,7 +16,6 @@ from service.settings import Settings
 from tests.deploy import dockerfile as df
 
 ROOT = df.ROOT
-rr = df.load_script("runtime_requirements")
 
 HADOLINT = shutil.which("hadolint", path=str(Path(sys.executable).parent)) or shutil.which("hadolint")
 
@@ -49,17 +48,6 @@ def test_every_ignore_pragma_is_explained_and_still_needed() -> None:
             )
             pragmas[n + 1] = set(m[1].split(","))  # a pragma covers the next line
     assert findings == {(line, code) for line, codes in pragmas.items() for code in codes}
-
-
-def test_runtime_requirements_are_pyprojects_pins_without_torch() -> None:
-    pyproject = ROOT / "pyproject.toml"
-    deps = tomllib.loads(pyproject.read_text())["project"]["dependencies"]
-    runtime = rr.runtime_requirements(pyproject)
-    names = {rr.requirement_name(d) for d in runtime}
-    assert set(rr.TRAINING_ONLY) <= {rr.requirement_name(d) for d in deps}  # the list names real pins
-    assert not names & set(rr.TRAINING_ONLY) and {"onnxruntime-gpu", "fastapi", "uvicorn"} <= names
-    assert len(runtime) + len(rr.TRAINING_ONLY) == len(deps) and all("==" in d for d in runtime)
-    assert rr.select(pyproject, ["torch"]) == [d for d in deps if d.startswith("torch==")]
 
 
 def test_runtime_stage_installs_no_torch_and_ships_the_exported_models() -> None:

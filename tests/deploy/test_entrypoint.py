@@ -1,8 +1,9 @@
 """The container's command, run here: it serves a tiny model dir, passes its own HEALTHCHECK, stops on SIGTERM.
 
 The command, its arguments and its environment are read from the Dockerfile's runtime stage (built
-as the CPU image), with only the host, port and model dir changed; torch and the other training-only
-packages and the parts of our packages that the image does not copy are made unimportable.
+as the CPU image), with only the host, port and model dir changed; every installed module that `pip install .`
+would not bring (torch, the training and test tools: tests/deploy/packaging.py) and the parts of our packages that
+the image does not copy are made unimportable.
 """
 
 from __future__ import annotations
@@ -23,11 +24,13 @@ import pytest
 from service.client import Client
 from service.engine import Engine
 from tests.deploy import dockerfile as df
+from tests.deploy import packaging as pk
 from tests.helpers.net import free_port
 
 
 def absent_from_image() -> set[str]:
-    """Modules the runtime image lacks: the training-only pins, and our packages or modules it does not copy."""
+    """Modules the runtime image lacks: those of distributions that pyproject's base requirements do not install,
+    and our packages or modules it does not copy."""
     include = tomllib.loads((df.ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"][
         "include"
     ]
@@ -37,7 +40,7 @@ def absent_from_image() -> set[str]:
         if i.keyword == "COPY" and "--from=" not in i.args
         for src in i.args.split()[:-1]
     ]
-    absent = set(df.load_script("runtime_requirements").TRAINING_ONLY)
+    absent = pk.modules_outside(pk.image_distributions())
     for package in (p.rstrip("*") for p in include):
         files = [s for s in sources if s.split("/")[0] == package]
         if package in files:  # the whole package is copied
@@ -58,7 +61,7 @@ import importlib.abc, sys
 class Blocked(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name in ABSENT or name.split(".")[0] in ABSENT:
-            raise ImportError(f"{name} is not in the serving image")
+            raise ModuleNotFoundError(f"{name} is not in the serving image")
 sys.meta_path.insert(0, Blocked())
 """
 
@@ -124,7 +127,9 @@ def inflight(url: str) -> float:
 def test_container_command_serves_passes_healthcheck_and_drains_on_sigterm(
     tiny_model_dir: Path, tmp_path: Path
 ) -> None:
-    (tmp_path / "sitecustomize.py").write_text(f"ABSENT = {sorted(absent_from_image())!r}\n" + BLOCKER)
+    absent = absent_from_image()
+    assert set(pk.TRAINING) <= absent  # the blocker blocks what it is for
+    (tmp_path / "sitecustomize.py").write_text(f"ABSENT = {set(absent)!r}\n" + BLOCKER)
     port, log = free_port(), tmp_path / "serve.log"
     url = f"http://127.0.0.1:{port}"
     with log.open("w") as out:

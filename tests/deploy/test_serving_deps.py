@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from importlib.metadata import requires
 
 from packaging.requirements import Requirement
 
-from tests.deploy import dockerfile as df
-
-SCRIPT = df.ROOT / "deploy" / "runtime_requirements.py"
+from tests.deploy import packaging as pk
 
 
 def image_requirements() -> dict[str, Requirement]:
-    """What the Dockerfile installs: the script's output, run the way the image runs it."""
-    out = subprocess.run(
-        [sys.executable, str(SCRIPT), str(df.ROOT / "pyproject.toml")],
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
-    )
-    return {(r := Requirement(line)).name.lower(): r for line in out.stdout.splitlines() if line.strip()}
+    """What the Dockerfile installs: `pip install .`, pyproject's base dependencies (test_packaging.py)."""
+    return {r.name.lower(): r for r in pk.requirements()}
 
 
 def test_image_requirements_pull_in_uvloop_and_httptools_through_uvicorn_standard():

@@ -104,10 +104,3 @@ def test_no_settings_error_echoes_the_token():
     out = done.stdout + done.stderr
     assert done.returncode != 0 and "PLANS_API_TOKEN must be at least 16 characters" in out and token not in out, out
     assert len(out.strip().splitlines()) == 1, out
-
-
-def test_runtime_requirements_without_an_argument_prints_its_usage():
-    script = [sys.executable, "deploy/runtime_requirements.py"]
-    done = subprocess.run(script, capture_output=True, text=True, cwd=ROOT, timeout=60)
-    assert done.returncode == 2 and done.stderr.startswith("usage: runtime_requirements.py")
-    assert "Traceback" not in done.stderr

@@ -141,7 +141,7 @@ def run(opts: Options) -> dict:
     slices = max(1, math.ceil(opts.duration_s / opts.slice_s))
     rows = []
     with server.service(root, [opts.preset], opts.out / "logs" / f"{opts.name}.log", env) as srv:
-        settings = {**server.SERVICE_DEFAULTS, **env}
+        settings = {**server.SERVICE_DEFAULTS, **env, "PLANS_GRPC_PORT": srv.env["PLANS_GRPC_PORT"]}  # gRPC kinds
         mix = hostile.Mix(srv.url, feeds, settings, opts.preset, opts.hostile_share, opts.hostile_bomb_bytes)
         with mix:
             run_wrk(srv.url + path, body, opts.connections, opts.warmup_s)  # mix's slice -1

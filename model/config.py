@@ -192,6 +192,7 @@ PRESETS: dict[str, type[PlanSConfig]] = {"wote": WoteConfig, "resworld": ResWorl
 def config_from_dict(d: dict[str, Any]) -> PlanSConfig:
     """Rebuild a preset config from `to_dict()` output."""
     d = dict(d)
+    d.setdefault("cost_target", "styled")  # saved before the field existed: trained on the styled target
     name = d.pop("preset")
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")

@@ -15,7 +15,7 @@ import torch
 from export.onnx_export import export_graph, preset_metadata
 from export.verify import parity
 from model.checkpoint import load_checkpoint
-from model.config import config_from_dict
+from model.config import WoteConfig, config_from_dict
 from model.decoder import CostMapDecoder
 from model.eval.ablations import main as ablation_main
 from model.eval.loop import evaluate
@@ -31,7 +31,7 @@ from tests.model.world_fixtures import TINY_WOTE, tiny_wote
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
 
 SWITCHES = {  # each switch's non-default value
-    "cost_target": "style_free",
+    "cost_target": "styled",
     "host_future": "noisy",
     "use_film": False,
     "use_style": False,
@@ -94,7 +94,7 @@ def test_style_free_target_is_the_hand_smoothed_neutral_mask_for_every_style():
 
 
 def test_styled_target_still_depends_on_the_style_and_stays_binary():
-    cfg = tiny_wote(**SMALL_FRAME)
+    cfg = tiny_wote(**SMALL_FRAME, cost_target="styled")
     conservative, aggressive = (cost_gt(straight_scene(), cfg, np.array(s)) for s in ((0.0, 0.0), (1.0, 1.0)))
     assert conservative[0].sum() > aggressive[0].sum() and set(np.unique(conservative)) <= {0.0, 1.0}
 
@@ -105,7 +105,7 @@ def test_style_free_batches_carry_the_binary_masks_the_evaluation_measures_again
     masks = np.stack([cost_masks(s.scene, cfg) for s in samples])
     np.testing.assert_array_equal(batch["cost_mask"].numpy(), masks)
     assert set(np.unique(masks)) <= {0.0, 1.0} and len(np.unique(batch["cost_gt"].numpy())) > 2
-    assert "cost_mask" not in preset_for(tiny_wote()).world().batch((1, 0, 0), 1)[0]
+    assert "cost_mask" not in preset_for(tiny_wote(cost_target="styled")).world().batch((1, 0, 0), 1)[0]
 
 
 def test_lagged_host_predicts_the_present_boxes_in_every_slot():
@@ -209,17 +209,18 @@ def test_each_switch_round_trips_through_the_config_dict_and_plans_train(tmp_pat
     assert json.loads((tmp_path / "wote.json").read_text())[field] == SWITCHES[field]
 
 
-def test_the_shipped_wote_checkpoint_without_the_switches_loads_with_todays_behaviour():
-    described = json.loads((WEIGHTS / "wote.json").read_text())
-    assert not SWITCHES.keys() & described.keys()  # saved before the switches existed
-    cfg = load_checkpoint(WEIGHTS / "wote.safetensors").cfg
+def test_a_config_saved_before_the_switches_loads_with_the_behaviour_it_was_trained_with():
+    described = {k: v for k, v in WoteConfig().to_dict().items() if k not in SWITCHES}  # as saved before them
+    cfg = config_from_dict(described)
     assert (cfg.cost_target, cfg.host_future, cfg.use_film, cfg.use_style, cfg.cost_loss_weight) == (
-        "styled",
+        "styled",  # the target every checkpoint before the switch was trained on, not today's default
         "oracle",
         True,
         True,
         1.0,
     )
+    shipped = load_checkpoint(WEIGHTS / "wote.safetensors").cfg
+    assert shipped.cost_target == json.loads((WEIGHTS / "wote.json").read_text()).get("cost_target", "styled")
 
 
 def test_a_graph_without_film_keeps_the_service_inputs(tmp_path):

@@ -40,7 +40,8 @@ def test_graphs_and_shard_arrays_match_the_contract(make_cfg, graphs, plan_keys)
     assert PlanS(cfg).graph_names == graphs
     assert shard_keys(cfg) == COMMON_KEYS + plan_keys
     batch = preset_for(cfg).world().batch((0, 0, 0), 2)[0]
-    assert tuple(batch) == shard_keys(cfg)
+    assert "cost_mask" in batch  # the style-free target's binary masks: what the evaluation measures, not trained on
+    assert tuple(k for k in batch if k != "cost_mask") == shard_keys(cfg)
 
 
 def test_history_length_comes_from_the_preset():

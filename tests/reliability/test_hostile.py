@@ -1,8 +1,11 @@
 """The hostile-input table (issue 14): bodies built to stall or balloon the decoder, uploads that stall, budgets.
 
 Each row is answered with its 4xx (or 503/408) while a probe hits `/v2/health/live` every 10 ms against a
-real `plans-serve` on 127.0.0.1; the server's peak RSS comes from the kernel (`VmHWM` after resetting it
-through `/proc/PID/clear_refs`), not from sampling. The admission middleware driven directly over ASGI, where
+real `plans-serve` on 127.0.0.1 (each probe answered 200), and the server's event loop, watched from inside
+(LAG_WATCHER), stalls no more than for a plain request of the same size, or for idling, measured in the same
+test (a probe's own wait is no measure on a busy machine: it waits for this process and the scheduler too);
+the server's peak RSS comes from the kernel (`VmHWM` after resetting it through `/proc/PID/clear_refs`), not
+from sampling. The admission middleware driven directly over ASGI, where
 "nothing was read" can be checked exactly: test_hostile_asgi.py; V2 strictness: test_hostile_v2.py.
 """
 
@@ -31,7 +34,9 @@ MIB = 1 << 20
 BODY_TIMEOUT_S = 2.0
 MAX_BODY = 64 * MIB
 BUDGET = 256 * MIB
-PROBE_LIMIT_S = 0.1  # no health probe waits longer than this while a hostile request is handled
+# the loop may stall up to 2x its stall for the baseline + this: 5x the worst idle stall per second measured with
+# two busy loops beside (load 8: 6-9 ms), where an unbounded decode stalls it for 0.2 s to seconds
+LAG_SLACK_S = 0.05
 ENV = {
     "PLANS_BODY_TIMEOUT_S": str(BODY_TIMEOUT_S),
     "PLANS_MAX_BODY_BYTES": str(MAX_BODY),
@@ -42,14 +47,71 @@ ENV = {
 }
 PREDICT = "/v1/models/wote/predict"
 MSGPACK_TYPE = {"Content-Type": codec.MSGPACK}
+LAG_PERIOD_S = 0.002
+# plans-serve with a watcher on its event loop: a task sleeps LAG_PERIOD_S at a time and appends "start end" (its
+# time.monotonic(), the clock this process reads too) to $PLANS_LAG_FILE when it woke more than 1 ms late: the
+# loop's own view of each stall, with no client, socket or scheduler of this process in between.
+LAG_WATCHER = f"""
+import asyncio, os, time
+import service.cli as cli
+
+async def watch(path):
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    while True:
+        start = time.monotonic()
+        await asyncio.sleep({LAG_PERIOD_S})
+        end = time.monotonic()
+        if end - start > {LAG_PERIOD_S} + 0.001:
+            os.write(fd, f"{{start}} {{end}}\\n".encode())
+
+class Watched(cli.DrainingServer):
+    async def startup(self, sockets=None):
+        self.watcher = asyncio.get_running_loop().create_task(watch(os.environ["PLANS_LAG_FILE"]))
+        await super().startup(sockets)
+
+cli.DrainingServer = Watched
+cli.main()
+"""
 
 
 @pytest.fixture(scope="module")
 def srv(tiny, tmp_path_factory):
-    """One `plans-serve` process (`--workers 1`: the budgets are per process, and its RSS is the one measured)."""
-    log = Path(tmp_path_factory.mktemp("hostile")) / "serve.log"
-    with bench_server.service(tiny.model_dir, ["wote"], log, ENV, workers=1) as server:
+    """One `plans-serve` process (`--workers 1`: the budgets are per process, and its RSS and loop are the ones
+    measured), its loop watched (LAG_WATCHER); `.lag_file` is where the watcher writes."""
+    folder = Path(tmp_path_factory.mktemp("hostile"))
+    env = ENV | {"PLANS_LAG_FILE": str(folder / "lag.txt")}
+    server = bench_server.service(tiny.model_dir, ["wote"], folder / "serve.log", env, workers=1)
+    assert server.cmd[1:3] == ["-m", "service.cli"]
+    server.cmd[1:3] = ["-c", LAG_WATCHER]  # the same arguments, to the same main()
+    server.lag_file = folder / "lag.txt"
+    with server:
         yield server
+
+
+class LoopLag:
+    """The server loop's worst stall while the block runs, from the samples its watcher wrote (LAG_WATCHER)."""
+
+    def __init__(self, srv) -> None:
+        self.path, self.worst = srv.lag_file, 0.0
+
+    def __enter__(self) -> LoopLag:
+        self.start = time.monotonic()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        time.sleep(0.05)  # a stall that ends as the block ends is written when the watcher wakes
+        end = time.monotonic()
+        text = self.path.read_text() if self.path.exists() else ""
+        for start, stop in (map(float, line.split()) for line in text.splitlines()):
+            if stop >= self.start and start <= end:
+                self.worst = max(self.worst, stop - start - LAG_PERIOD_S)
+
+    def check(self, baseline: LoopLag) -> None:
+        limit = 2 * baseline.worst + LAG_SLACK_S
+        assert self.worst <= limit, (
+            f"the server's loop stalled {self.worst * 1e3:.0f} ms, over {limit * 1e3:.0f} "
+            f"(its baseline in this test: {baseline.worst * 1e3:.0f} ms)"
+        )
 
 
 def get_live(url: str) -> int:
@@ -92,8 +154,8 @@ class Probe:
         self._thread.join(timeout=10)
 
     def check(self) -> None:
+        """Every probe answered 200 (how long each waited depends on this machine's load: LoopLag measures that)."""
         assert len(self.waits) >= 10 and not self.failures, (len(self.waits), self.failures[:3])
-        assert max(self.waits) < PROBE_LIMIT_S, f"a health probe waited {max(self.waits) * 1e3:.0f} ms"
 
 
 def reset_peak_rss(pid: int) -> int:
@@ -138,14 +200,20 @@ sys.stdout.buffer.write(answer)
 """
 
 
-def post_hostile(srv, body: bytes, content_type: str, tmp_path: Path) -> tuple[int, dict, int, int]:
-    """POST `body` from another process (the probe's timings see the server, not this process's GIL) while
-    probing; the status, the JSON answer, and the server's peak RSS growth over its RSS before."""
+def plain_body(content_type: str, size: int) -> bytes:
+    """About `size` bytes of `content_type` that decode at once (one bin or one string as bev) and are refused."""
+    if content_type == codec.MSGPACK:
+        return msgpack.packb({"inputs": {"bev": b"\0" * (size - 32)}})
+    return b'{"inputs": {"bev": "' + b"0" * (size - 32) + b'"}}'
+
+
+def upload(srv, body: bytes, content_type: str, tmp_path: Path) -> tuple[int, dict, LoopLag]:
+    """POST `body` from another process (neither this process's GIL nor its memory is the server's) while
+    probing; the status, the JSON answer and the server loop's worst stall meanwhile."""
     file = tmp_path / "body"
     file.write_bytes(body)
     host, port = srv.url.removeprefix("http://").split(":")
-    before = reset_peak_rss(srv.proc.pid)
-    with Probe(srv.url) as probe:
+    with Probe(srv.url) as probe, LoopLag(srv) as lag:
         out = subprocess.run(
             [sys.executable, "-c", UPLOADER, host, port, PREDICT, content_type, str(file)],
             capture_output=True,
@@ -154,7 +222,20 @@ def post_hostile(srv, body: bytes, content_type: str, tmp_path: Path) -> tuple[i
         ).stdout
     probe.check()
     head, _, answer = out.partition(b"\r\n\r\n")
-    return int(head.split(b" ", 2)[1]), json.loads(answer), peak_rss(srv.proc.pid) - before, len(body)
+    return int(head.split(b" ", 2)[1]), json.loads(answer), lag
+
+
+def post_hostile(srv, body: bytes, content_type: str, tmp_path: Path) -> tuple[int, dict, int, int]:
+    """POST `body`, after a plain body of the same size and type (the baseline of the loop's stall, which
+    reading the body alone costs); the status, the JSON answer, and the server's peak RSS growth over its RSS
+    before."""
+    plain_status, _, baseline = upload(srv, plain_body(content_type, len(body)), content_type, tmp_path)
+    assert plain_status == 400
+    before = reset_peak_rss(srv.proc.pid)
+    status, answer, lag = upload(srv, body, content_type, tmp_path)
+    growth = peak_rss(srv.proc.pid) - before
+    lag.check(baseline)
+    return status, answer, growth, len(body)
 
 
 # -- decoding that cannot stall or balloon --------------------------------------------------------------
@@ -227,14 +308,17 @@ def read_until_closed(sock: socket.socket, deadline: float) -> bytes:
 
 
 def test_stalled_uploads_get_408_and_are_closed_while_health_answers(srv):
+    with Probe(srv.url), LoopLag(srv) as idle:
+        time.sleep(1.0)  # the baseline: the loop answering probes only
     start = time.monotonic()
-    with Probe(srv.url) as probe:
+    with Probe(srv.url) as probe, LoopLag(srv) as lag:
         socks = [stalled_upload(srv.url, MIB) for _ in range(200)]
         deadline = start + BODY_TIMEOUT_S + 5
         answers = [read_until_closed(s, deadline) for s in socks]
     for s in socks:
         s.close()
     probe.check()
+    lag.check(idle)
     assert all(a.startswith(b"HTTP/1.1 408 ") and b"PLANS_BODY_TIMEOUT_S" in a for a in answers), answers[0][:200]
     assert time.monotonic() - start >= BODY_TIMEOUT_S - 0.5  # the deadline is the setting, not something sooner
 

@@ -18,7 +18,7 @@ run: $(VENV)
 	@test -f models/wote/learned.onnx -a -f models/resworld/coupler.onnx || { echo "make run: no exported graphs in models/ (and no weights/<preset>.safetensors to export)"; exit 1; }
 	$(BIN)/plans-serve --host 127.0.0.1 --port 8000 --models wote,resworld --model-dir models
 
-test: $(VENV) lint
+test: $(VENV) lint typecheck
 	$(BIN)/pytest -q -m "not slow"
 
 lint: $(VENV)

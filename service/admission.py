@@ -124,8 +124,8 @@ class BodyReader:
                 message = await self._receive()
         except TimeoutError:
             self.done = True
-            message = f"body: no data for {self.timeout_s:g} s (PLANS_BODY_TIMEOUT_S); closing the connection"
-            raise ApiError(408, message, CLOSE) from None
+            reason = f"body: no data for {self.timeout_s:g} s (PLANS_BODY_TIMEOUT_S); closing the connection"
+            raise ApiError(408, reason, CLOSE) from None
         if message["type"] != "http.request":
             self.done = True
             return message

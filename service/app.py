@@ -16,14 +16,18 @@ from service.admission import Admission, Budget
 from service.deps import error_response
 from service.drain import Drain, DrainGate
 from service.errors import CLIENT_GONE, ApiError, Disconnected
-from service.fastpath import FastPath
+from service.fastpath import FastPath, Handler
 from service.grpc import server as grpc_serving
 from service.routes import ops, render, shm, v1, v2
 from service.runtime import Runtime
 from service.settings import Settings
 
 log = logging.getLogger("plans.app")
-LEAN_ROUTES = {("v1", "predict"): v1.handle, ("v1", "render"): render.handle, ("v2", "infer"): v2.handle_infer}
+LEAN_ROUTES: dict[tuple[str, str], Handler] = {
+    ("v1", "predict"): v1.handle,
+    ("v1", "render"): render.handle,
+    ("v2", "infer"): v2.handle_infer,
+}
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
@@ -59,7 +63,7 @@ def create_app(settings: Settings) -> FastAPI:
     # DrainGate and Admission run in front of it as they do in front of FastAPI's routes.
     app.add_middleware(FastPath, runtime=app.state.runtime, routes=LEAN_ROUTES)
     app.add_middleware(DrainGate, drain=app.state.drain)
-    budget = Budget(settings.max_connections, settings.max_inflight_bytes)  # added last: outermost, before any body
+    budget = Budget(settings.max_connections, settings.inflight_budget)  # added last: outermost, before any body
     app.state.budget = budget  # gRPC's ModelInfer is admitted against the same one
     app.add_middleware(
         Admission,
@@ -70,10 +74,11 @@ def create_app(settings: Settings) -> FastAPI:
     )
     routers = [v1.router, v2.router, v2.infer_router, shm.router, render.router, ops.router]
     openapi.install(app, routers, token_set=settings.api_token is not None)
-    app.add_exception_handler(ApiError, _api_error)
-    app.add_exception_handler(HTTPException, _http_error)
-    app.add_exception_handler(RequestValidationError, _validation_error)
-    app.add_exception_handler(Disconnected, _client_gone)
+    # Starlette types a handler as taking any Exception, so one typed for its own class is refused: hence the ignores
+    app.add_exception_handler(ApiError, _api_error)  # type: ignore[arg-type]
+    app.add_exception_handler(HTTPException, _http_error)  # type: ignore[arg-type]
+    app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(Disconnected, _client_gone)  # type: ignore[arg-type]
     return app
 
 

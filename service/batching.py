@@ -101,6 +101,12 @@ class Batcher:
     def queued(self) -> int:
         return len(self._queue)
 
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        """The loop `start` ran on (the futures, timers and answers are its)."""
+        assert self._loop is not None, "Batcher.start() first"
+        return self._loop
+
     def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._thread = threading.Thread(target=self._work, name=f"plans-{self.name}", daemon=True)
@@ -118,7 +124,7 @@ class Batcher:
             if not p.future.done():
                 p.future.set_exception(overloaded(f"{self.name}: the server is shutting down"))
         if self._running is not None:
-            self._idle = self._loop.create_future()
+            self._idle = self.loop.create_future()
             await self._idle
         self._inbox.put(None)  # the thread ends after it; nobody waits for it on the loop
 
@@ -128,7 +134,7 @@ class Batcher:
             raise overloaded(f"{self.name}: the server is shutting down")
         if len(self._queue) >= self.limits.queue_limit:
             raise overloaded(f"{self.name}: {len(self._queue)} requests queued (queue_limit); retry shortly")
-        p = Pending(job, self._loop.create_future())
+        p = Pending(job, self.loop.create_future())
         self._queue.append(p)
         self._watch(p)
         self._dispatch()
@@ -142,12 +148,12 @@ class Batcher:
     # -- the deadline heap ----------------------------------------------------------------------------
     def _watch(self, p: Pending) -> None:
         """Put the job's deadline (its own timeout, capped by request_timeout_s) in the heap; re-arm if earliest."""
-        deadline = self._loop.time() + self._timeout(p.job)
+        deadline = self.loop.time() + self._timeout(p.job)
         heapq.heappush(self._deadlines, (deadline, next(self._seq), p))
         if self._timer is None or deadline < self._timer.when():
             if self._timer is not None:
                 self._timer.cancel()
-            self._timer = self._loop.call_at(deadline, self._expire)
+            self._timer = self.loop.call_at(deadline, self._expire)
 
     def _timeout(self, job: Job) -> float:
         own = job.params.timeout_s
@@ -155,7 +161,7 @@ class Batcher:
 
     def _expire(self) -> None:
         """Answer 504 to every job past its deadline, then re-arm for the earliest one left."""
-        self._timer, now = None, self._loop.time()
+        self._timer, now = None, self.loop.time()
         while self._deadlines and (self._deadlines[0][0] <= now or self._deadlines[0][2].future.done()):
             _, _, p = heapq.heappop(self._deadlines)
             if not p.future.done():
@@ -166,7 +172,7 @@ class Batcher:
                 which = "request_timeout_s" if limit == self.limits.timeout_s else "the request's timeout"
                 p.future.set_exception(ApiError(504, f"{self.name}: no answer within {which}={limit:g} s"))
         if self._deadlines and not self._stopping:
-            self._timer = self._loop.call_at(self._deadlines[0][0], self._expire)
+            self._timer = self.loop.call_at(self._deadlines[0][0], self._expire)
 
     # -- batches --------------------------------------------------------------------------------------
     def _dispatch(self) -> None:
@@ -177,7 +183,7 @@ class Batcher:
         wait = head.enqueued + self.limits.max_queue_delay_s - time.perf_counter()
         if wait > 0 and self._samples(head.job.key) < self.limits.max_batch_size:
             if self._collect is None:
-                self._collect = self._loop.call_later(wait, self._collected)
+                self._collect = self.loop.call_later(wait, self._collected)
             return
         self._running = self._take()
         self._inbox.put([p.job for p in self._running])
@@ -192,7 +198,7 @@ class Batcher:
             self._collect.cancel()
             self._collect = None
         head = self._queue.popleft()
-        taken, samples, rest = [head], head.job.samples, deque()
+        taken, samples, rest = [head], head.job.samples, deque[Pending]()
         for p in self._queue:
             if p.future.done():  # cancelled a moment ago: its request is leaving
                 p.queued = False
@@ -214,6 +220,7 @@ class Batcher:
     def _finished(self, outcomes: list[Outcome], compute: float, started: float) -> None:
         """Loop thread: answer the batch's futures (those still waiting), then start the next batch."""
         batch, self._running = self._running, None
+        assert batch is not None  # a batch ran: this is its answer
         samples = sum(p.job.samples for p in batch)
         for p, outcome in zip(batch, outcomes, strict=True):
             if p.job.hold is not None:
@@ -240,14 +247,14 @@ class Batcher:
             if self.observe is not None and answered:
                 self.observe(sum(j.samples for j, _ in answered), compute, [o for _, o in answered])
             try:
-                self._loop.call_soon_threadsafe(self._finished, outcomes, compute, started)
+                self.loop.call_soon_threadsafe(self._finished, outcomes, compute, started)
             except RuntimeError:  # the loop is closed: nobody is left to answer
                 return
 
     def _run(self, jobs: list[Job]) -> list[Outcome]:
         """One engine call for the jobs; if it fails, each job alone, so that only a failing job gets the error."""
         try:
-            answers = self.executor.run(jobs)
+            answers: list[Outcome] = list(self.executor.run(jobs))
         except Exception as exc:
             if len(jobs) == 1:
                 return [self._failure(exc, jobs[0])]

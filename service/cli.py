@@ -31,7 +31,8 @@ from service.model_api import ModelAPI
 from service.settings import Settings
 
 log = logging.getLogger("plans.cli")
-EXIT_GRACE_S = 1.0  # after the drain: how long uvicorn may take to close connections before it cancels requests
+EXIT_GRACE_S = 1  # s (uvicorn takes an int): after the drain, how long uvicorn may take to close connections before
+# it cancels requests
 LOOP = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio"  # uvicorn[standard] ships it: measured faster
 SPARE_FILES = 256  # descriptors kept free below the open-file limit for graphs, shared memory, gRPC and logs
 
@@ -58,10 +59,10 @@ class DrainingServer(uvicorn.Server):
             log.warning("the supervisor is gone: draining")
             self.handle_exit(signal.SIGTERM, None)
         if self.deadline is not None and not self.should_exit:
-            self.drain_step()
+            self.drain_step(self.deadline)
         return await super().on_tick(counter)
 
-    def drain_step(self) -> None:
+    def drain_step(self, deadline: float) -> None:
         """Stop listening (once), then exit when nothing begun is left, or at the deadline."""
         busy = busy_connections(self.server_state.connections)
         if self.listening:
@@ -75,7 +76,7 @@ class DrainingServer(uvicorn.Server):
                 self.drain.inflight,
                 self.drain_timeout_s,
             )
-        if (busy == 0 and self.drain.inflight == 0) or time.monotonic() >= self.deadline:
+        if (busy == 0 and self.drain.inflight == 0) or time.monotonic() >= deadline:
             log.info("drained (%d request(s) still in flight): exiting", busy)
             self.should_exit = True
 

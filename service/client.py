@@ -58,7 +58,7 @@ def wire_array(name: str, value: Any) -> np.ndarray:
         raise ValueError(f"{name}: expected numbers ({want.name}), got dtype {arr.dtype.name}")
     wide = arr.astype(np.float64)
     if want.kind == "u":
-        info = np.iinfo(want)
+        info = np.iinfo(want)  # type: ignore[type-var]  # numpy's stubs: a dtype of unknown kind is not one
         if wide.size and (np.any(wide != np.round(wide)) or wide.min() < info.min or wide.max() > info.max):
             raise ValueError(f"{name}: expected integers in [{info.min}, {info.max}] for {want.name}")
     return wide.astype(want)
@@ -233,7 +233,9 @@ class SharedArrays:
                     f"{key}: {arr.nbytes} bytes at offset {offset} do not fit "
                     f"the {self.memory.size}-byte region {self.name!r}"
                 )
-            np.frombuffer(self.memory.buf, arr.dtype, arr.size, offset).reshape(arr.shape)[...] = arr
+            buf = self.memory.buf  # typeshed's `memoryview | None`: None only once closed
+            assert buf is not None
+            np.frombuffer(buf, arr.dtype, arr.size, offset).reshape(arr.shape)[...] = arr
             refs[key] = {"shm": self.name, "offset": offset, "dtype": arr.dtype.name, "shape": list(arr.shape)}
             offset += -(-arr.nbytes // self.ALIGN) * self.ALIGN
         return refs

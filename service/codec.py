@@ -56,7 +56,10 @@ def unique_map(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     out = dict(pairs)
     if len(out) != len(pairs):
         seen: set = set()
-        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+        for twice, _ in pairs:
+            if twice in seen:
+                break
+            seen.add(twice)
         raise bad_request(f"body: key {twice!r} given twice in one map")
     return out
 
@@ -114,7 +117,7 @@ def load_msgpack(body: bytes | bytearray) -> object:
         raise
 
 
-def load_json(body: bytes | bytearray | memoryview) -> object:
+def load_json(body: bytes | bytearray) -> object:  # json.loads takes no memoryview
     """JSON within the bounds: values and lists counted from the bytes before the parse, maps during it."""
     check_json_size(body)
     return json.loads(body, object_pairs_hook=Bounded().map)
@@ -240,7 +243,7 @@ def checked_nbytes(field: str, dtype: object, shape: object, max_bytes: int) -> 
 
 
 def array_from_buffer(
-    field: str, dtype: np.dtype, shape: tuple[int, ...], nbytes: int, buf: bytes | memoryview
+    field: str, dtype: np.dtype, shape: tuple[int, ...], nbytes: int, buf: bytes | bytearray | memoryview | np.ndarray
 ) -> np.ndarray:
     """A read-only array view over `buf` once its length matches the declared header."""
     if len(buf) != nbytes:
@@ -252,7 +255,7 @@ def array_from_buffer(
 
 def tensor_buffer(
     field: str, tensor: dict[str, Any], nbytes: int, shm: Lease | None = None
-) -> bytes | memoryview | np.ndarray:
+) -> bytes | bytearray | memoryview | np.ndarray:
     """The raw bytes of a tensor: a msgpack bin, base64 text, or `nbytes` at `offset` of region `shm` (copied)."""
     if "shm" in tensor:
         if "data" in tensor:

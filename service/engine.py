@@ -303,7 +303,7 @@ class Engine:
                     f"output {spec.name!r}: dims {unknown} not fixed by any input; run_bound cannot pre-allocate it"
                 )
             shapes[spec.name] = tuple(
-                d if d is not None else sizes[n] for d, n in zip(spec.shape, spec.dim_names, strict=True)
+                d if d is not None else sizes[str(n)] for d, n in zip(spec.shape, spec.dim_names, strict=True)
             )
         return shapes
 

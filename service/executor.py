@@ -29,6 +29,7 @@ class Executor:
                 groups.setdefault(job.history.shape[1:], []).append(job)
         for waiting in groups.values():
             history = waiting[0].history if len(waiting) == 1 else np.concatenate([j.history for j in waiting])
+            assert history is not None  # grouped above: each has one
             style = self.engines[STYLE_GRAPH].run({"history": history}, ["style"])["style"]
             for job, lo, hi in _rows(waiting):
                 job.feeds["style"], job.history = style[lo:hi], None

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, MutableMapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,8 +31,8 @@ from service.runtime import Outcome, Runtime, Served
 
 log = logging.getLogger("plans.fastpath")
 
-Scope = dict[str, Any]
-Receive = Callable[[], Awaitable[dict[str, Any]]]
+Scope = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[MutableMapping[str, Any]]]
 Send = Callable[[dict[str, Any]], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
@@ -151,7 +151,9 @@ async def _watched(handler: Handler, call: Call) -> Reply:
     except asyncio.CancelledError:
         if call.gone is None:  # cancelled by the server (the drain's deadline): not the client's doing
             raise
-        asyncio.current_task().uncancel()  # type: ignore[union-attr]  (the watcher's cancel, handled here)
+        task = asyncio.current_task()
+        assert task is not None  # a coroutine run as a task
+        task.uncancel()  # the watcher's cancel, handled here
         raise call.gone from None
     finally:
         if call.watcher is not None:

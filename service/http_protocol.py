@@ -78,7 +78,7 @@ def bounded_protocol(limits: Limits, base: type = HttpToolsProtocol) -> type:
         raise TypeError(f"bounded_protocol extends uvicorn's httptools protocol, not {base.__name__}")
     waiting: OrderedDict[Any, None] = OrderedDict()  # connections with no request in the app, longest waiting first
 
-    class Bounded(base):  # type: ignore[misc, valid-type]
+    class Bounded(base):
         _timer: asyncio.TimerHandle | None = None  # the idle or header deadline
         _send_timer: asyncio.TimerHandle | None = None
         _in_head = True  # no request yet, between requests, or a request's line and headers still arriving
@@ -88,7 +88,7 @@ def bounded_protocol(limits: Limits, base: type = HttpToolsProtocol) -> type:
         _refusal: Refused | None = None
         _held: tuple[Budget, int] | None = None  # unsent answer bytes counted against a budget
 
-        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        def connection_made(self, transport: asyncio.Transport) -> None:
             super().connection_made(transport)
             self._arm(limits.idle_timeout_s)
             if len(self.connections) > limits.max_open:

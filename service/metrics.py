@@ -8,6 +8,7 @@ windows each worker shares (service/stats.py).
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -21,6 +22,11 @@ LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5,
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 COST_BUCKETS = tuple(i / 10 for i in range(1, 11))  # cost_map is a sigmoid: in [0, 1]
 MULTIPROC_DIR = "PROMETHEUS_MULTIPROC_DIR"
+
+
+def inference_rate(window: Window) -> float:
+    """The window's inferences per second (the gauge's value)."""
+    return float(window.summary("")["inferences_per_s"])
 
 
 class Metrics:
@@ -84,12 +90,12 @@ class Metrics:
             self.shared.start()
         else:
             for m in models:
-                self.rate.labels(m).set_function(lambda w=self.windows[m]: w.summary("")["inferences_per_s"])
+                self.rate.labels(m).set_function(functools.partial(inference_rate, self.windows[m]))
         self._cost_children = {m: [self.cost.labels(m, c) for c in CHANNELS] for m in models}
 
     def _set_rates(self) -> None:
         for model, window in self.windows.items():
-            self.rate.labels(model).set(window.summary("")["inferences_per_s"])
+            self.rate.labels(model).set(inference_rate(window))
 
     def exposition(self) -> bytes:
         """The Prometheus text of every worker (multiprocess mode), or of this app's registry."""

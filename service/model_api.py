@@ -267,7 +267,7 @@ class ModelAPI:
         if arr.dtype == want:
             return arr
         if spec.name == "bev" and arr.dtype == np.float16:
-            return cast(arr, np.float32)  # converted once, on arrival
+            return cast(arr, np.dtype(np.float32))  # converted once, on arrival
         if arr.dtype == np.float64 and want.kind == "f":
             return arr.astype(want)
         if arr.dtype == np.float64 and want.kind == "u":

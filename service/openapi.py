@@ -16,6 +16,7 @@ from fastapi import APIRouter, FastAPI, Response
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse
+from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
 from service.codec import OUTPUT_FORMATS
@@ -151,7 +152,7 @@ def v1_predict_body(body: dict[str, Any]) -> dict[str, Any]:
 def guarded_operations(routers: list[APIRouter]) -> set[tuple[str, str]]:
     """(method, path) of every route behind `require_token`: those of the routers that depend on it."""
     locked = [r for r in routers if any(d.dependency is require_token for d in r.dependencies)]
-    routes = [route for router in locked for route in router.routes]
+    routes = [route for router in locked for route in router.routes if isinstance(route, APIRoute)]
     return {(m.lower(), route.path) for route in routes for m in getattr(route, "methods", ())}
 
 

@@ -62,7 +62,7 @@ def to_pixels(xy: np.ndarray, cfg: dict[str, Any], scale: float) -> np.ndarray:
 def panel(channel: np.ndarray, scale: int) -> Image.Image:
     """One (H, W) cost channel as an image oriented like `to_pixels` (row i along x, column j along y)."""
     rgb = colormap(channel[::-1, ::-1], "viridis")  # x up, y to the left
-    return Image.fromarray(rgb).resize((rgb.shape[1] * scale, rgb.shape[0] * scale), Image.NEAREST)
+    return Image.fromarray(rgb).resize((rgb.shape[1] * scale, rgb.shape[0] * scale), Image.Resampling.NEAREST)
 
 
 def ticks(low: float, high: float) -> np.ndarray:
@@ -113,10 +113,10 @@ def draw_map(img: Image.Image, scene: Scene) -> None:
     for n, line in enumerate(pixels):
         if n not in highlighted:
             draw.line(line.ravel().tolist(), fill=scene.colours[n], width=2)  # flat x, y, ...: no tuple per point
-    for n, colour in ((scene.native, NATIVE), (scene.best, CHOSEN)):
-        if n is not None:
-            draw.line(pixels[n].ravel().tolist(), fill=OUTLINE, width=5)
-            draw.line(pixels[n].ravel().tolist(), fill=colour, width=3)
+    for marked, colour in ((scene.native, NATIVE), (scene.best, CHOSEN)):
+        if marked is not None:
+            draw.line(pixels[marked].ravel().tolist(), fill=OUTLINE, width=5)
+            draw.line(pixels[marked].ravel().tolist(), fill=colour, width=3)
 
 
 def draw_axes(
@@ -235,7 +235,7 @@ def render_png(
     ids = drawn(len(trajectories), scores, best, native, max_drawn)
     if scores is not None:
         span = float(scores.max() - scores.min()) or 1.0
-        colours = [tuple(int(c) for c in rgb) for rgb in colormap((scores[ids] - scores.min()) / span, "plasma")]
+        colours = [(int(r), int(g), int(b)) for r, g, b in colormap((scores[ids] - scores.min()) / span, "plasma")]
     else:
         colours = [CHOSEN] * len(ids)
     shown, at = trajectories[ids], {int(i): k for k, i in enumerate(ids)}

@@ -180,6 +180,11 @@ class Settings(BaseSettings):
             raise ValueError(f"PLANS_OPTIMIZATION must be one of {', '.join(OPT_LEVEL_NAMES)}; got {value!r}")
         return value
 
+    @property
+    def inflight_budget(self) -> int:
+        """max_inflight_bytes, its default filled in (by _budget_fits_a_body, when the settings were made)."""
+        return self.max_inflight_bytes or 4 * self.max_body_bytes
+
     @model_validator(mode="after")
     def _budget_fits_a_body(self) -> Settings:
         if self.max_inflight_bytes is None:
@@ -195,7 +200,7 @@ class Settings(BaseSettings):
     @classmethod
     def _token_length(cls, value: SecretStr | None, info: ValidationInfo) -> SecretStr | None:
         if value is not None and len(value.get_secret_value()) < 16:
-            raise ValueError(f"PLANS_{info.field_name.upper()} must be at least 16 characters (or unset)")
+            raise ValueError(f"PLANS_{str(info.field_name).upper()} must be at least 16 characters (or unset)")
         return value
 
     @field_validator("shm_key_prefix")

@@ -21,7 +21,7 @@ from service.shm import Lease
 TYPED = {"FP32": "fp32_contents", "UINT8": "uint_contents", "INT64": "int64_contents"}  # FP16 travels raw only
 
 
-def parameter_value(param: object) -> bool | int | float | str | None:
+def parameter_value(param: Any) -> bool | int | float | str | None:
     """An InferParameter's one value (None when none is set)."""
     choice = param.WhichOneof("parameter_choice")
     return None if choice is None else getattr(param, choice)

@@ -6,6 +6,8 @@ and a process holding both (a test, a benchmark driving us with tritonclient) mu
 
 from __future__ import annotations
 
+from typing import Any
+
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from service.grpc.descriptor import SERIALIZED
@@ -15,12 +17,12 @@ POOL = descriptor_pool.DescriptorPool()
 POOL.Add(descriptor_pb2.FileDescriptorProto.FromString(SERIALIZED))
 
 
-def message(name: str) -> type:
+def message(name: str) -> Any:  # a protobuf class made at run time: no static attributes
     """The class of `inference.<name>`."""
     return message_factory.GetMessageClass(POOL.FindMessageTypeByName(f"inference.{name}"))
 
 
-def rpc_types(method: str) -> tuple[type, type]:
+def rpc_types(method: str) -> tuple[Any, Any]:
     """(request class, response class) of one RPC of the service."""
     rpc = POOL.FindServiceByName(SERVICE).FindMethodByName(method)
     return message_factory.GetMessageClass(rpc.input_type), message_factory.GetMessageClass(rpc.output_type)

@@ -45,7 +45,7 @@ VERSION = version("plans")
 STOP_GRACE_S = 1.0  # on shutdown: how long calls in flight may take (the HTTP drain has waited already)
 DEADLINE_SLACK_S = 0.25  # see _why_cancelled
 SHM_TOKEN_KEY = "plans-shm-token"  # the metadata key of PLANS_SHM_TOKEN: HTTP's Plans-Shm-Token header, lower case
-Handler = Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]
+Handler = Callable[[Any, Any, grpc.aio.ServicerContext], Awaitable[Any]]  # a method: (self, request, context)
 SERVICERS: weakref.WeakKeyDictionary[grpc.aio.Server, Servicer] = weakref.WeakKeyDictionary()  # each server's
 
 
@@ -269,7 +269,7 @@ async def start(runtime: Runtime, drain: Drain, budget: Budget | None = None) ->
         ("grpc.http2.bdp_probe", 0),
     ]
     server = grpc.aio.server(options=options)
-    budget = budget or Budget(s.max_connections, s.max_inflight_bytes)
+    budget = budget or Budget(s.max_connections, s.inflight_budget)
     servicer = SERVICERS[server] = Servicer(runtime, drain, budget)
     server.add_generic_rpc_handlers((handlers(servicer),))
     where = address(s.grpc_host, s.grpc_port)

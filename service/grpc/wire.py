@@ -15,6 +15,7 @@ codec.MAX_ARRAY_ITEMS dimensions, and everything but the tensors' bytes is at mo
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
@@ -133,7 +134,7 @@ class Scan:
         return count
 
 
-def split_request(message: bytes) -> tuple[object, list[memoryview]]:
+def split_request(message: bytes) -> tuple[Any, list[memoryview]]:
     """A serialized ModelInferRequest -> (the request parsed without its raw tensors, the raw tensors as views);
     a message past the bounds (module docstring) is a 400 or 413 before protobuf sees it."""
     data = memoryview(message)
@@ -165,7 +166,7 @@ def split_request(message: bytes) -> tuple[object, list[memoryview]]:
 
 def join_response(head: bytes, raws: list[memoryview]) -> bytes:
     """The serialized response without raw outputs + each raw output as field 6: one copy of each tensor."""
-    parts = [head]
+    parts: list[bytes | memoryview] = [head]
     for raw in raws:
         parts += [RAW_OUTPUT_TAG, _encode_varint(raw.nbytes), raw]
     return b"".join(parts)

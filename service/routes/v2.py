@@ -75,12 +75,12 @@ async def handle_infer(call: Call) -> Reply:
     answer = await call.runtime.infer(
         call.served, parsed.arrays, parameters, call.outcome, call.hold, timeout_s=parsed.timeout_s
     )
-    content, header_length = kserve.build_infer_response(
+    content, json_bytes = kserve.build_infer_response(
         call.model, parsed, answer.outputs(), call.outcome.timing(), call.hold.lease
     )
-    if header_length is None:
+    if json_bytes is None:
         return Reply(content, "application/json", {})
-    return Reply(content, "application/octet-stream", {kserve.HEADER_LENGTH: str(header_length)})
+    return Reply(content, "application/octet-stream", {kserve.HEADER_LENGTH: str(json_bytes)})
 
 
 @infer_router.post(

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
-pytest.importorskip("ray")
+pytest.importorskip("ray", reason="Ray is the [ray] extra (make installs it): pip install -e '.[ray]'")
 from ray.serve.schema import ServeDeploySchema  # noqa: E402
 
 from deploy.ray.serve_app import build  # noqa: E402

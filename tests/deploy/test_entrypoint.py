@@ -2,7 +2,7 @@
 
 The command, its arguments and its environment are read from the Dockerfile's runtime stage (built
 as the CPU image), with only the host, port and model dir changed; every installed module that `pip install .`
-would not bring (torch, the training and test tools: tests/deploy/packaging.py) and the parts of our packages that
+would not bring (torch, the training and test tools: tests/deploy/project_deps.py) and the parts of our packages that
 the image does not copy are made unimportable.
 """
 
@@ -24,7 +24,7 @@ import pytest
 from service.client import Client
 from service.engine import Engine
 from tests.deploy import dockerfile as df
-from tests.deploy import packaging as pk
+from tests.deploy import project_deps as pk
 from tests.helpers.net import free_port
 
 

@@ -9,7 +9,7 @@ import shlex
 from packaging.utils import canonicalize_name
 
 from tests.deploy import dockerfile as df
-from tests.deploy import packaging as pk
+from tests.deploy import project_deps as pk
 
 SERVING = {"onnxruntime-gpu", "fastapi", "uvicorn", "uvloop", "httptools", "grpcio", "onnx", "safetensors"}
 

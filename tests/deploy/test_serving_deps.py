@@ -6,7 +6,7 @@ from importlib.metadata import requires
 
 from packaging.requirements import Requirement
 
-from tests.deploy import packaging as pk
+from tests.deploy import project_deps as pk
 
 
 def image_requirements() -> dict[str, Requirement]:

@@ -1,5 +1,6 @@
 """What `pip install .` puts in the serving image: pyproject.toml's requirements, followed through the installed
-distributions' own metadata (their Requires-Dist, markers evaluated on this machine)."""
+distributions' own metadata (their Requires-Dist, markers evaluated on this machine). Not named packaging.py:
+ray_serve_check.py runs with this folder first on sys.path, and would import it for the `packaging` distribution."""
 
 from __future__ import annotations
 

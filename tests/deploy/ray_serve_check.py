@@ -19,6 +19,10 @@ ROOT = Path(__file__).resolve().parents[2]
 os.environ |= {
     "RAY_USAGE_STATS_ENABLED": "0",  # no usage report
     "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # a single-node instance: every Ray process uses 127.0.0.1
+    # Serve's proxy must say it is ready within 5 s, three times, else it is killed and restarted: on a busy
+    # 2-core machine it was not, every time (serve.start itself waits up to 60 s for it)
+    "RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S": "60",
+    "RAY_SERVE_PROXY_HEALTH_CHECK_TIMEOUT_S": "60",
     "PYTHONPATH": os.pathsep.join(
         filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])
     ),  # replicas import deploy.ray

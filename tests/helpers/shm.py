@@ -10,6 +10,14 @@ import numpy as np
 
 V2_TYPES = {"float32": "FP32", "float16": "FP16", "uint8": "UINT8", "int64": "INT64"}
 REGISTER = "/v2/systemsharedmemory/region/{}/register"
+# a plans-serve of several workers with shared memory on, one ORT thread each and no gRPC listener
+WORKERS_SHM_ENV = {
+    "PLANS_MODELS": "wote",
+    "PLANS_SHARED_MEMORY": "true",
+    "PLANS_THREADS": "1",
+    "PLANS_DRAIN_TIMEOUT_S": "5",
+    "PLANS_GRPC_PORT": "0",
+}
 
 
 def unique(stem: str) -> str:

@@ -16,16 +16,10 @@ import pytest
 
 from bench import server as bench_server
 from service.shm_region import SHM_DIR
-from tests.helpers.shm import unique
+from tests.helpers.shm import WORKERS_SHM_ENV, unique
 
 WORKERS = 2
-ENV = {
-    "PLANS_MODELS": "wote",
-    "PLANS_SHARED_MEMORY": "true",
-    "PLANS_THREADS": "1",
-    "PLANS_DRAIN_TIMEOUT_S": "5",
-    "PLANS_GRPC_PORT": "0",
-}
+ENV = WORKERS_SHM_ENV
 WARM_UP = 20
 SLACK = 6  # descriptors a worker may hold beyond its warm count: a connection still closing, the last stale region
 

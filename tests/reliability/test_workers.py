@@ -21,19 +21,13 @@ from service import codec
 from service.stats import FLUSH_S
 from tests.helpers.net import Upload
 from tests.helpers.reference import torch_reference
-from tests.helpers.shm import put, unique
+from tests.helpers.shm import WORKERS_SHM_ENV, put, unique
 from tests.helpers.tiny import make_inputs
 from tests.helpers.wire import msgpack_body
 
 WORKERS = 2
 FRESH = 16  # requests, each on a new connection: all on one worker has odds 2**-15
-ENV = {
-    "PLANS_MODELS": "wote",
-    "PLANS_SHARED_MEMORY": "true",
-    "PLANS_THREADS": "1",
-    "PLANS_DRAIN_TIMEOUT_S": "5",
-    "PLANS_GRPC_PORT": "0",
-}
+ENV = WORKERS_SHM_ENV
 
 
 def workers_listening(srv: bench_server.Server) -> int:

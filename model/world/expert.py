@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.style import STYLE_ACCEL_SCALE
-from model.world.scene import EGO_HALF, Scene, lane_offset
+from model.world.scene import EGO_HALF, Scene, in_ego_corridor
 
 MIN_SPEED = 0.5  # m/s, the history never stops
 SIM_DT = 0.1  # s, expert integration step
@@ -101,9 +101,7 @@ def stop_limit(scene: Scene, t: float, front: float, speed: float, plan: Manoeuv
     ahead = rear > front
     when = t + np.clip((rear - front) / max(speed, REACH_SPEED), 0.0, None)  # (boxes,) when the ego gets there
     bx, by = b[:, 0] + b[:, 5] * when * c, b[:, 1] + b[:, 5] * when * s
-    reach = np.abs(np.sin(b[:, 2] - np.arctan(scene.curvature * bx))) * b[:, 3] + b[:, 4]  # lateral half extent
-    in_path = np.abs(lane_offset(scene, bx, by) - plan.offset(when)) - reach < EGO_HALF[1] + 0.5
-    hit = ahead & in_path
+    hit = ahead & in_ego_corridor(scene.curvature, b, bx, by, plan.offset(when))
     return float(rear[hit].min() - STOP_GAP) if hit.any() else np.inf
 
 

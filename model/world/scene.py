@@ -22,6 +22,7 @@ P_CROSSING = 0.2  # a pedestrian crossing the road ahead
 SPEED_RANGE = (2.0, 14.0)  # ego speed now, m/s
 SEEN_DECEL = 3.0  # m/s^2: what blocks the ego lane appears where stopping for it needs no more than this
 SEEN_GAP = 3.0 + 2 * EGO_HALF[0]  # m added to that stopping distance (the expert's stop gap, two half lengths)
+CORRIDOR_ROOM = 0.5  # m beyond the ego's half width, each side, that a box must keep to be out of the ego's way
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,13 @@ class Scene:
 def lane_offset(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Lateral offset of points from the ego lane's centreline (a vertical shift of the curve)."""
     return y - 0.5 * scene.curvature * x * x
+
+
+def in_ego_corridor(curvature: float, boxes: np.ndarray, x: np.ndarray, y: np.ndarray, offset=0.0) -> np.ndarray:
+    """True where boxes (N, 7), placed at (x, y), reach into the ego's corridor (its half width plus CORRIDOR_ROOM)
+    around the lateral `offset` from the ego lane's centreline, given each box's heading against the road."""
+    reach = np.abs(np.sin(boxes[:, 2] - np.arctan(curvature * x))) * boxes[:, 3] + boxes[:, 4]  # lateral half extent
+    return np.abs(y - 0.5 * curvature * x * x - offset) - reach < EGO_HALF[1] + CORRIDOR_ROOM
 
 
 def on_road(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -105,7 +113,7 @@ def sample_boxes(
         half = CONE_HALF if rng.random() < 0.6 else BARRIER_HALF
         boxes.append(_box(k, rng.uniform(lo, hi), lane + rng.uniform(-1.0, 1.0), half, 0.0, STATIC))
     near = max(8.0, speed * speed / (2.0 * SEEN_DECEL) + SEEN_GAP)  # a hazard nearer than this is a crash already
-    ahead = (near, max(near, hi - 2.0))  # where hazards in the ego lane start: seen in time, inside the grid
+    ahead = (near, hi - 2.0)  # where hazards in the ego lane are placed (when seen): in time, inside the grid
     seen = near < hi - 2.0
     if rng.random() < P_BLOCKER and seen:  # something stands in the ego lane ahead
         half = (CAR_HALF, BARRIER_HALF, CONE_HALF)[rng.integers(0, 3)]
@@ -147,8 +155,7 @@ def sample_boxes(
         )
     arr = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     near_ego = box_distance(arr, np.zeros(1), np.zeros(1))[:, 0] < EGO_HALF[0] + 1.0
-    reach = np.abs(np.sin(arr[:, 2] - np.arctan(k * arr[:, 0]))) * arr[:, 3] + arr[:, 4]  # lateral half extent
-    in_lane = np.abs(arr[:, 1] - 0.5 * k * arr[:, 0] ** 2) - reach < EGO_HALF[1] + 0.5
+    in_lane = in_ego_corridor(k, arr, arr[:, 0], arr[:, 1])
     unseen = in_lane & (arr[:, 0] - arr[:, 3] > 0.0) & (arr[:, 0] - arr[:, 3] < near)  # too close to stop for
     return arr[~near_ego & ~unseen]
 

@@ -46,10 +46,8 @@ def collect(
 ) -> dict:
     """Over `scenes` scenes of a split: each source's uncalibrated anchor cost (N, A), the native scores (N, A),
     the expert's nearest anchor (N,) and, if asked, every candidate's driving metrics and per-scene samples."""
-    world, acc = (
-        preset_for(model.cfg).world(regime),
-        {"costs": {s: [] for s in COST_SOURCES}, "scores": [], "target": []},
-    )
+    world = preset_for(model.cfg).world(regime)
+    acc = {"costs": {s: [] for s in COST_SOURCES}, "scores": [], "target": []}
     acc |= {"tables": [], "samples": [], "anchors": []}
     with torch.no_grad():
         for chunk in tqdm(range(0, scenes, batch_size), desc=f"scenes of split {split}", leave=False):
@@ -70,6 +68,16 @@ def collect(
     return out | (
         {"tables": acc["tables"], "samples": acc["samples"], "anchors": torch.cat(acc["anchors"])} if tables else {}
     )
+
+
+def collect_regimes(model: PlanS, split: int, seed: int, scenes: int, batch_size: int) -> dict[str, dict]:
+    """`collect` with driving tables in every regime. The regimes share every scene, anchor and expert and differ
+    only in the host's plan (model.world), so the tables, samples and anchors of the first serve all of them and
+    the others collect only their costs and native scores."""
+    first, *others = REGIMES
+    base = collect(model, split, seed, scenes, batch_size, True, first)
+    shared = {k: base[k] for k in ("tables", "samples", "anchors")}
+    return {first: base} | {r: collect(model, split, seed, scenes, batch_size, False, r) | shared for r in others}
 
 
 def fit_scale_offset(cost: torch.Tensor, scores: torch.Tensor, target: torch.Tensor) -> tuple[float, float]:
@@ -105,7 +113,7 @@ def calibrate(
     returns it and the record of the fit (every source's validation sweep in each regime)."""
     set_calibration(model, identity(model))
     train = collect(model, TRAIN_SPLIT, seed, train_scenes, batch_size, tables=False)
-    valid = {r: collect(model, VALID_SPLIT, seed, valid_scenes, batch_size, True, r) for r in REGIMES}
+    valid = collect_regimes(model, VALID_SPLIT, seed, valid_scenes, batch_size)
     calibration, record = (
         {},
         {

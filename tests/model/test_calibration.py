@@ -19,11 +19,13 @@ from model.calibration import (
 from model.checkpoint import load_checkpoint, save_checkpoint
 from model.config import WoteConfig
 from model.contract import default_lambda_from_meta
-from model.eval.calibrate import fit_scale_offset
+from model.eval.calibrate import VALID_SPLIT, collect, collect_regimes, fit_scale_offset
 from model.examples import example_inputs
 from model.presets import PlanS
+from model.world.expert import REGIMES
 from service.model_api import ModelAPI
 from service.settings import Settings
+from tests.model.world_fixtures import tiny_wote
 
 CFG = WoteConfig(
     grid_h=16, grid_w=16, bev_channels=8, num_anchors=12, film_hidden=8, decoder_hidden=8, semantic_h=24, semantic_w=32
@@ -108,3 +110,21 @@ def test_service_serves_each_sources_calibrated_lambda_unless_the_request_names_
     for source, cal in FITTED.items():
         assert api.parse_parameters({"cost_source": source}).lam == cal.default_lambda
         assert api.parse_parameters({"cost_source": source, "lambda": 3.0}).lam == 3.0
+
+
+def test_every_regime_gets_the_tables_it_would_collect_itself_and_its_own_host_scores():
+    """Reference: the navsim validation scenes collected on their own, driving tables and all."""
+    torch.manual_seed(0)
+    model = PlanS(tiny_wote()).eval()
+    shared = collect_regimes(model, VALID_SPLIT, 0, 12, 4)  # 12 scenes: some host is blind in stress only
+    own = collect(model, VALID_SPLIT, 0, 12, 4, True, "navsim")
+    got = shared["navsim"]
+    for key in ("scores", "target", "anchors"):
+        torch.testing.assert_close(got[key], own[key], rtol=0, atol=0)
+    for source, cost in own["costs"].items():
+        torch.testing.assert_close(got["costs"][source], cost, rtol=0, atol=0)
+    for mine, theirs in zip(got["tables"], own["tables"], strict=True):
+        assert mine.keys() == theirs.keys() and all(np.array_equal(mine[k], theirs[k]) for k in mine)
+    assert all(np.array_equal(a.expert, b.expert) for a, b in zip(got["samples"], own["samples"], strict=True))
+    assert list(shared) == list(REGIMES)
+    assert not torch.equal(shared["stress"]["scores"], got["scores"])  # a host blind in stress only: its own scores

@@ -26,6 +26,7 @@ from starlette.responses import Response
 from service.codec import body_too_large
 from service.deps import check_token
 from service.errors import ApiError, Disconnected
+from service.kserve import ascii_count
 from service.model_api import Hold
 from service.runtime import Outcome, Runtime, Served
 
@@ -80,7 +81,7 @@ Handler = Callable[[Call], Awaitable[Reply]]
 
 async def read_body(receive: Receive, declared: str | None, limit: int) -> bytes | bytearray:
     """One buffer grown as the chunks arrive (413 past `limit`); a lone chunk is kept as it came."""
-    size = int(declared) if declared is not None and declared.isdigit() else None
+    size = int(declared) if declared is not None and ascii_count(declared) else None
     if size is not None and size > limit:
         raise body_too_large(size, limit)
     message = await receive()

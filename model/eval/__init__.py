@@ -1,1 +1,2 @@
-"""Evaluation on held-out synthetic scenes: metrics, the loop, figures and the report (`plans-eval`: model.evaluate)."""
+"""Evaluation on held-out synthetic scenes: the loop, calibration and the report over the presets (`plans-eval`:
+model.evaluate); the metrics they compute are `model.metrics`, below the presets."""

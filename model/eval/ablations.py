@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 from model.eval.report import _table
-from model.eval.stats import fmt
+from model.metrics.stats import fmt
 
 # directory name -> (the plans-train switch, what it takes away), in the order of the table
 ABLATIONS = {

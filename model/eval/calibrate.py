@@ -7,7 +7,7 @@ checkpoint that carries them (same weights). Every number here is measured in th
   where log(1 - sigmoid(c)) is about 0) bite exactly as much as imitating the expert asks for.
 - the default lambda, per source, on VALIDATION scenes (a split of their own, apart from plans-eval's test scenes)
   of both regimes of the world (model.world.expert.REGIMES: the same scenes, hosts blind in 60% and 12% of them):
-  the lambda of the sweep with the best PDMS-like score (model.eval.driving) averaged over the two regimes, one
+  the lambda of the sweep with the best PDMS-like score (model.metrics.driving) averaged over the two regimes, one
   lambda served whatever the host. A lambda at either end of the sweep is recorded as such (`at_edge`)."""
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ from model.calibration import (
 )
 from model.checkpoint import load_checkpoint, save_checkpoint
 from model.contract import COST_SOURCES
-from model.eval.selection import LAMBDAS, candidate_tables, choose, selection_metrics
 from model.fusion import fuse_rewards
 from model.losses import nearest_anchor
+from model.metrics.selection import LAMBDAS, candidate_tables, choose, selection_metrics
 from model.presets import PlanS, preset_for
 from model.presets.wote import scorer_outputs
 from model.world import TRAIN_SPLIT

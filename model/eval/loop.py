@@ -11,7 +11,7 @@ import torch
 from tqdm import tqdm
 
 from model.calibration import get_calibration
-from model.eval.metrics import (
+from model.metrics.measures import (
     STYLES,
     goals,
     map_metrics,

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.eval.driving import COLUMNS
-from model.eval.figures import figure_styles, most_crowded
 from model.eval.loop import evaluate, style_maps
-from model.eval.stats import fmt
+from model.metrics.driving import COLUMNS
+from model.metrics.figures import figure_styles, most_crowded
+from model.metrics.stats import fmt
 from model.presets import PlanS, preset_for
 
 SCENES_DIR = "scenes"  # the per-scene CSVs, beside report.json

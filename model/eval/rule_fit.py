@@ -4,7 +4,7 @@ the synthetic world, with whatever world and anchor vocabulary are there now.
 The ego's footprint is the world's and is not fitted. For every combination of the grid (the lateral margins of
 the dynamic, offroad and static channels, and sigma), the rule's raw anchor cost c of each scene is fused with the
 host's native scores, r + lambda * max(-softplus(c), log 1e-6), at each lambda of the sweep; the argmax anchor is
-scored with the driving metrics (model.eval.driving), and a combination scores the mean PDMS-like score at its best
+scored with the driving metrics (model.metrics.driving), and a combination scores the mean PDMS-like score at its best
 lambda. model.eval.calibrate fits the deployed scale and offset of c later; the sweep reaches far enough to stand
 in for the offset (see LAMBDAS), and --calibrate fits both for each combination instead (about 3 s each).
 
@@ -27,8 +27,8 @@ from tqdm import tqdm
 
 from model.config import CHANNEL_WEIGHTS, WoteConfig, sample_map
 from model.eval.calibrate import fit_scale_offset
-from model.eval.selection import candidate_tables, choose
 from model.losses import nearest_anchor
+from model.metrics.selection import candidate_tables, choose
 from model.presets import preset_for
 from model.rule import rule_cost_logits
 from model.world import TRAIN_SPLIT

@@ -145,7 +145,7 @@ class Preset(ABC):
         return {}
 
     def goals(self, report: dict) -> dict[str, dict]:
-        """The preset's own goals, beside the shared ones of model.eval.metrics.goals."""
+        """The preset's own goals, beside the shared ones of model.metrics.measures.goals."""
         return {}
 
     @abstractmethod

@@ -10,11 +10,11 @@ import torch
 from torch import nn
 
 from model.config import ResWorldConfig
-from model.eval.driving import previous_pose
-from model.eval.figures import most_crowded, save_figure, show_map
-from model.eval.metrics import NEITHER, both_beats_neither, horizon_headline, horizon_metrics
 from model.graphs import Graph, RegressionCoupler, StyleGraph
 from model.losses import cost_loss, waypoint_loss
+from model.metrics.driving import previous_pose
+from model.metrics.figures import most_crowded, save_figure, show_map
+from model.metrics.measures import NEITHER, both_beats_neither, horizon_headline, horizon_metrics
 from model.presets.base import Batch, PlanS, Preset, Shape, TrainDefaults
 from model.style import kinematic_style_score, style_dropout
 from model.world import PlanInputs, WorldSample

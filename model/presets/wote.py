@@ -12,11 +12,11 @@ from torch import nn
 from model.calibration import get_calibration
 from model.config import WoteConfig
 from model.contract import COST_SOURCES
-from model.eval.figures import save_figure, show_map
-from model.eval.headline import headline, headline_goals
-from model.eval.selection import EXPERT, NATIVE, candidate_tables, expert_metrics, selection_metrics, sweep
 from model.graphs import LearnedScorer, ResidualScorer, RuleScorer, ScorerOutput, StyleGraph
 from model.losses import anchor_loss, cost_loss, nearest_anchor
+from model.metrics.figures import save_figure, show_map
+from model.metrics.headline import headline, headline_goals
+from model.metrics.selection import EXPERT, NATIVE, candidate_tables, expert_metrics, selection_metrics, sweep
 from model.presets.base import Batch, PlanS, Preset, Shape, TrainDefaults, call_graph
 from model.world import PlanInputs, WorldSample
 from model.world.host import HostScores, load_anchors
@@ -84,7 +84,7 @@ class WotePreset(Preset):
     def evaluate_batch(
         self, model: PlanS, variants: dict[str, PlanS], batch: Batch, samples: list[WorldSample]
     ) -> tuple[dict, dict]:
-        """Cost maps per source and the per-scene driving metrics (model.eval.driving) of every selection: native,
+        """Cost maps per source and the per-scene driving metrics (model.metrics.driving) of every selection: native,
         each source at its calibrated default lambda and over the lambda sweep, and the expert's own plan
         (wote has no coupling variants: `variants` is not read)."""
         outs = scorer_outputs(model, batch)

@@ -19,7 +19,7 @@ from model.config import WoteConfig, config_from_dict
 from model.decoder import CostMapDecoder
 from model.eval.ablations import main as ablation_main
 from model.eval.loop import evaluate
-from model.eval.metrics import map_metrics
+from model.metrics.measures import map_metrics
 from model.presets import PlanS, preset_for
 from model.train import TrainConfig, main, train
 from model.world import EVAL_SPLIT

@@ -1,9 +1,9 @@
-"""The NAVSIM-like driving metrics (model.eval.driving) against hand-computed cases and a brute-force polygon test."""
+"""The NAVSIM-like driving metrics (model.metrics.driving) against hand cases and a brute-force polygon test."""
 
 import numpy as np
 import pytest
 
-from model.eval.driving import (
+from model.metrics.driving import (
     COLUMNS,
     MIN_PROGRESS_M,
     STATIC_COLLISION,

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from model.checkpoint import save_checkpoint
-from model.eval.driving import candidate_metrics, previous_pose
-from model.eval.metrics import auroc, iou
-from model.eval.selection import candidate_tables, selection_metrics
 from model.evaluate import main
+from model.metrics.driving import candidate_metrics, previous_pose
+from model.metrics.measures import auroc, iou
+from model.metrics.selection import candidate_tables, selection_metrics
 from model.presets import PlanS, preset_for
 from tests.model.world_fixtures import tiny_resworld, tiny_wote
 

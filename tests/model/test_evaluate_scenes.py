@@ -11,11 +11,11 @@ import torch
 from model.analyze import analyze, read_scores
 from model.analyze import main as analyze_main
 from model.checkpoint import save_checkpoint
-from model.eval.driving import COLUMNS
 from model.eval.seeds import seed_summary
-from model.eval.selection import with_derived
-from model.eval.stats import bootstrap, mean_interval, ratio_interval
 from model.evaluate import main
+from model.metrics.driving import COLUMNS
+from model.metrics.selection import with_derived
+from model.metrics.stats import bootstrap, mean_interval, ratio_interval
 from model.presets import PlanS
 from tests.model.world_fixtures import tiny_wote
 

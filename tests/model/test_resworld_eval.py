@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from model.checkpoint import load_checkpoint, save_checkpoint
-from model.eval.metrics import both_beats_neither, box_collisions, horizon_headline, horizon_metrics
+from model.metrics.measures import both_beats_neither, box_collisions, horizon_headline, horizon_metrics
 from model.presets import PlanS, preset_for
 from model.world import WorldSample
 from model.world.scene import EGO_HALF, STATIC, VEHICLE, Scene

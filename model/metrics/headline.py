@@ -1,5 +1,5 @@
 """The wote report's headline: each selection at its default lambda against the native scores, every figure a
-mean over test scenes with its 95% bootstrap interval (model.eval.stats), and the goals they are held to.
+mean over test scenes with its 95% bootstrap interval (model.metrics.stats), and the goals they are held to.
 Every goal stays in the report, met or not."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from model.contract import COST_SOURCES
-from model.eval.selection import EXPERT, LAMBDAS, NATIVE
-from model.eval.stats import bootstrap, mean_interval, ratio_interval
+from model.metrics.selection import EXPERT, LAMBDAS, NATIVE
+from model.metrics.stats import bootstrap, mean_interval, ratio_interval
 
 HEADLINE_METRICS = (
     "score",

@@ -1,19 +1,19 @@
 """Which anchor each wote selection picks, and its driving metrics: the native scores alone, and fusion with each
 cost source's (calibrated) anchor cost over one lambda sweep. Every candidate's metrics are computed once per scene
-(model.eval.driving), so a selection is an index into them."""
+(model.metrics.driving), so a selection is an index into them."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from model.eval.driving import (
+from model.fusion import fuse_rewards
+from model.metrics.driving import (
     best_safe_progress,
     candidate_metrics,
     pdm_scores,
     previous_pose,
 )
-from model.fusion import fuse_rewards
 from model.world import WorldSample
 from model.world.expert import lane_follow
 

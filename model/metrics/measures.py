@@ -1,6 +1,6 @@
 """The evaluation's metrics, as plain functions of arrays and scenes: cost maps against ground truth, resworld's
-waypoints against the scene geometry (box collisions by model.eval.driving's separating-axis test; wote's driving
-metrics are model.eval.driving), resworld's headline with bootstrap intervals, style ordering, and the goals they
+waypoints against the scene geometry (box collisions by model.metrics.driving's separating-axis test; wote's driving
+metrics are model.metrics.driving), resworld's headline with bootstrap intervals, style ordering, and the goals they
 are held to."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import torch
 
 from model.config import PlanSConfig
 from model.contract import CHANNELS
-from model.eval.driving import agent_boxes, boxes_overlap, ego_boxes, kinematics
-from model.eval.stats import bootstrap, mean_interval
+from model.metrics.driving import agent_boxes, boxes_overlap, ego_boxes, kinematics
+from model.metrics.stats import bootstrap, mean_interval
 from model.world import WorldSample
 from model.world.raster import agent_distance, cell_points, safety_margin
 from model.world.scene import Scene

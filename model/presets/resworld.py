@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from model.config import ResWorldConfig
-from model.graphs import Graph, RegressionCoupler, StyleGraph
+from model.graphs import CouplerOutput, Graph, RegressionCoupler, StyleGraph
 from model.losses import cost_loss, waypoint_loss
 from model.metrics.driving import previous_pose
 from model.metrics.figures import most_crowded, save_figure, show_map
@@ -91,12 +91,11 @@ class ResWorldPreset(Preset):
         metrics, maps = {}, {}
         previous = np.stack([previous_pose(s.history) for s in samples])
         for name, m in ({MAIN: model} | variants).items():
-            out = m.graphs["coupler"](batch["bev"], batch["ego"], m.graphs["style"](batch["history"]), batch["queries"])
+            out = couple(m, batch)
             metrics[name] = horizon_metrics(samples, out.waypoints.double().numpy(), previous, m.cfg.dt)
             if not maps:
                 maps["learned"] = out.cost_map.numpy()
-        host = np.stack([s.reference for s in samples]).astype(np.float64)
-        metrics[HOST_PLAN] = horizon_metrics(samples, host, previous, self.cfg.dt)
+        metrics[HOST_PLAN] = host_plan_metrics(samples, previous, self.cfg.dt)
         return maps, metrics
 
     def summarize(self, report: dict, per_scene: dict) -> dict:
@@ -123,6 +122,18 @@ class ResWorldPreset(Preset):
         }
 
 
+def couple(model: PlanS, batch: Batch) -> CouplerOutput:
+    """The coupler's cost map and waypoints for the style the model's GRU reads off the history."""
+    style = model.graphs["style"](batch["history"])
+    return model.graphs["coupler"](batch["bev"], batch["ego"], style, batch["queries"])
+
+
+def host_plan_metrics(samples: list[WorldSample], previous: np.ndarray, dt: float) -> dict[str, np.ndarray]:
+    """The horizon metrics of the host's own plan, the queries every coupler is fed."""
+    host = np.stack([s.reference for s in samples]).astype(np.float64)
+    return horizon_metrics(samples, host, previous, dt)
+
+
 def figure_waypoints(models: dict[str, PlanS], kept: dict, path: Path) -> None:
     """The waypoints of each coupling variant over the learned hazard map, with the expert and the host's plan."""
     import matplotlib.pyplot as plt
@@ -132,7 +143,7 @@ def figure_waypoints(models: dict[str, PlanS], kept: dict, path: Path) -> None:
     one = {k: v[i : i + 1] for k, v in b.items()}
     fig, ax = plt.subplots(figsize=(4, 7))
     for name, model in models.items():
-        out = model.graphs["coupler"](one["bev"], one["ego"], model.graphs["style"](one["history"]), one["queries"])
+        out = couple(model, one)
         if name == MAIN:
             hazard = out.cost_map[0, :3].amax(dim=0).numpy()
             show_map(ax, hazard, cfg, "waypoints over max(dynamic, offroad, static)", cmap="Greys")

@@ -13,16 +13,19 @@ import logging
 import os
 import resource
 import signal
+import socket
 import sys
 import time
+from collections.abc import Callable
 from types import FrameType
+from typing import Any, NoReturn
 
 import uvicorn
 from pydantic import ValidationError
 
 from model.cli import HelpFormatter
-from service import workers
-from service.app import LOG_FORMAT, create_app
+from service import logs, workers
+from service.app import create_app
 from service.drain import Drain, busy_connections, counting_protocol
 from service.engine import select_providers, usable_providers
 from service.http_protocol import Limits, bounded_protocol
@@ -41,11 +44,24 @@ class DrainingServer(uvicorn.Server):
     """uvicorn whose first SIGTERM drains: it stops listening, answers every request begun, and exits 0 within
     drain_timeout_s. A second signal, or SIGINT, stops at once. A worker also drains when its supervisor is gone."""
 
-    def __init__(self, config: uvicorn.Config, drain: Drain, drain_timeout_s: float, parent: int | None = None) -> None:
+    def __init__(
+        self,
+        config: uvicorn.Config,
+        drain: Drain,
+        drain_timeout_s: float,
+        parent: int | None = None,
+        on_ready: Callable[[int], None] = lambda port: None,
+    ) -> None:
         super().__init__(config)
-        self.drain, self.drain_timeout_s, self.parent = drain, drain_timeout_s, parent
+        self.drain, self.drain_timeout_s, self.parent, self.on_ready = drain, drain_timeout_s, parent, on_ready
         self.deadline: float | None = None
         self.listening = True
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets=sockets)
+        if self.started:  # listening, and the lifespan has loaded and warmed every model
+            ports = [s.getsockname()[1] for server in getattr(self, "servers", []) for s in server.sockets]
+            self.on_ready(ports[0] if ports else self.config.port)  # the port the kernel picked for port 0
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
         if sig == signal.SIGTERM and self.deadline is None:  # runs between two bytecodes: just note it
@@ -81,8 +97,11 @@ class DrainingServer(uvicorn.Server):
             self.should_exit = True
 
 
-def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: bool) -> None:
-    """One server process: alone, or one worker of `--workers` (its own SO_REUSEPORT socket on the port)."""
+def serve_one(
+    settings: Settings, host: str, port: int, log_level: str, worker: bool, log_config: dict[str, Any] | None
+) -> None:
+    """One server process: alone, or one worker of `--workers` (its own SO_REUSEPORT socket on the port);
+    `log_config` is uvicorn's (service.logs.configure)."""
     fix_mmap_threshold(settings.malloc_mmap_threshold)  # before any request buffer exists (service/memory.py)
     app = create_app(settings)
     # No limit_concurrency: uvicorn's counts open sockets, so idle ones would refuse every request; admission
@@ -93,14 +112,28 @@ def serve_one(settings: Settings, host: str, port: int, log_level: str, worker: 
         host=host,
         port=port,
         log_level=log_level,
+        log_config=log_config,
         timeout_graceful_shutdown=EXIT_GRACE_S,
         http=protocol,
         loop=LOOP,
     )
-    server = DrainingServer(config, app.state.drain, settings.drain_timeout_s, os.getppid() if worker else None)
+    parent = os.getppid() if worker else None
+    server = DrainingServer(
+        config, app.state.drain, settings.drain_timeout_s, parent, ready_hook(settings, host, worker)
+    )
     server.run(sockets=[workers.reuse_port_socket(host, port)] if worker else None)
     if not server.started:
         sys.exit(workers.STARTUP_FAILURE)
+
+
+def ready_hook(settings: Settings, host: str, worker: bool) -> Callable[[int], None]:
+    """What a server does once it serves: a worker tells its supervisor (which says the line once all do); a
+    server alone says the line itself."""
+    if worker:
+        run_dir = settings.run_dir
+        assert run_dir is not None  # the supervisor sets PLANS_RUN_DIR
+        return lambda port: workers.mark_ready(run_dir)
+    return lambda port: log.info("%s", workers.ready_message(host, port, 1, settings.models, settings.grpc_port))
 
 
 def open_connections(settings: Settings) -> int:
@@ -117,6 +150,17 @@ def open_connections(settings: Settings) -> int:
             max(fits, 2),
         )
     return max(min(fits, settings.max_open_connections), 2)
+
+
+def refuse_settings(exc: ValidationError, log_level: str) -> NoReturn:
+    """Exit with one line per bad setting: JSON lines when PLANS_LOG_FORMAT asks for them (and is itself valid)."""
+    lines = [f"plans-serve: invalid setting {'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()]
+    if os.environ.get("PLANS_LOG_FORMAT") != "json" or any(e["loc"] == ("log_format",) for e in exc.errors()):
+        sys.exit("\n".join(lines))
+    logs.configure("json", log_level)
+    for line in lines:
+        log.error("%s", line)
+    sys.exit(1)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -144,12 +188,11 @@ def main(argv: list[str] | None = None) -> None:
     try:
         settings = Settings()  # fail here, with the message, rather than inside each worker
     except ValidationError as exc:  # one line per bad setting; inputs are hidden (a token must not be echoed)
-        lines = [f"plans-serve: invalid setting {'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()]
-        sys.exit("\n".join(lines))
-    logging.basicConfig(level=args.log_level.upper(), format=LOG_FORMAT)
+        refuse_settings(exc, args.log_level)
+    log_config = logs.configure(settings.log_format, args.log_level)
     count = 1 if args.worker else args.workers or workers.default_workers(settings.providers or usable_providers())
     if count == 1:
-        serve_one(settings, args.host, args.port, args.log_level, args.worker)
+        serve_one(settings, args.host, args.port, args.log_level, args.worker, log_config)
         return
     try:  # a missing or altered graph is refused here, in one line, rather than once by each worker
         for model in settings.models:
@@ -167,6 +210,8 @@ def main(argv: list[str] | None = None) -> None:
             args.log_level,
             settings.drain_timeout_s,
             threads_set="PLANS_THREADS" in os.environ,
+            models=settings.models,
+            grpc_port=settings.grpc_port,
         )
     except OSError as exc:  # the port is taken, or the host is not ours
         sys.exit(f"plans-serve: cannot listen on {args.host}:{args.port}: {exc.strerror}")

@@ -14,6 +14,7 @@ import numpy as np
 from service.admission import DecodePool
 from service.batching import Answer, Batcher, BatchLimits
 from service.errors import CLIENT_GONE, ApiError, Disconnected, overloaded
+from service.logs import access
 from service.metrics import Metrics
 from service.model_api import Hold, ModelAPI
 from service.settings import Settings
@@ -37,6 +38,8 @@ class Outcome:
     queue_s: float | None = None
     compute_s: float | None = None
     started: float = field(default_factory=time.perf_counter)
+    protocol: str = "http"  # for the access line (service.logs.access), with the request's V2 id when it has one
+    request_id: str | None = None
 
     @property
     def total_s(self) -> float:
@@ -162,12 +165,14 @@ class Runtime:
             yield outcome
         except ApiError as exc:
             self.metrics.request_done(label, exc.status, outcome.total_s)
+            access(label, exc.status, outcome)
             raise
         except Disconnected as exc:
             self.metrics.request_done(label, CLIENT_GONE, outcome.total_s)
-            log.info("%s: %s", label, exc)
+            access(label, CLIENT_GONE, outcome, str(exc))
             raise
         else:
             self.metrics.request_done(label, 200, outcome.total_s, outcome.queue_s, outcome.compute_s)
+            access(label, 200, outcome)
         finally:
             gauge.dec()

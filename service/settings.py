@@ -11,6 +11,7 @@ from pydantic import Field, SecretStr, ValidationInfo, field_validator, model_va
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from model.contract import DIM_RANGES, PRESET_NAMES
+from service.logs import LogFormat
 from service.ort_names import OPT_LEVEL_NAMES
 
 CommaList = Annotated[list[str], NoDecode]  # "a,b" or '["a","b"]' in the environment
@@ -142,6 +143,9 @@ class Settings(BaseSettings):
         None,
         description="the private directory the workers of one plans-serve share "
         "(metrics, stats, shared-memory table); plans-serve sets it",
+    )
+    log_format: LogFormat = Field(
+        "text", description="plans-serve's log lines: text, or json (one object a line: time, level, logger, ...)"
     )
 
     @field_validator("models", "providers", "shm_allowed_uids", mode="before")

@@ -35,6 +35,7 @@ MAX_FAST_CRASHES = 5  # this many fast crashes of one slot in a row: it cannot r
 KILL_AFTER_S = 5.0  # past the drain timeout (and uvicorn's grace): a worker still alive is killed
 POLL_S = 0.1
 CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"  # "QUOTA PERIOD" or "max PERIOD"
+READY_DIR = "ready"  # in the run directory: one empty file, named by its pid, per worker that is serving
 
 
 def cores() -> int:
@@ -82,6 +83,19 @@ def hold_port(host: str, port: int) -> socket.socket:
     return reuse_port_socket(host, port)
 
 
+def ready_message(host: str, port: int, count: int, models: list[str], grpc_port: int) -> str:
+    """The one line that says the server is up: every worker listening, every model loaded and warm."""
+    where = f"[{host}]" if ":" in host else host
+    grpc = f" (gRPC {where}:{grpc_port})" if grpc_port else ""
+    plural = "s" if count != 1 else ""
+    return f"ready on http://{where}:{port}{grpc}: {count} worker{plural}, models {', '.join(models)}"
+
+
+def mark_ready(run_dir: Path) -> None:
+    """Called by a worker once it listens with its models warm: the supervisor waits for one file per worker."""
+    (run_dir / READY_DIR / str(os.getpid())).touch()
+
+
 def backoff(fast_crashes: int) -> float:
     """The wait before restarting a worker after `fast_crashes` crashes in a row within QUICK_DEATH_S of its start:
     none after one that had served a while (an OOM kill under load), then BACKOFF_S doubling up to BACKOFF_MAX_S."""
@@ -92,8 +106,11 @@ class Supervisor:
     """Start `count` workers, restart one that dies (after a backoff when it keeps dying young: a crash loop stops
     the server), pass SIGTERM/SIGINT on, clean up."""
 
-    def __init__(self, count: int, worker_argv: list[str], env: dict[str, str], drain_timeout_s: float) -> None:
+    def __init__(
+        self, count: int, worker_argv: list[str], env: dict[str, str], drain_timeout_s: float, ready: str = ""
+    ) -> None:
         self.count, self.worker_argv, self.env = count, worker_argv, env
+        self.ready = ready  # logged once, when every worker first serves (PLANS_RUN_DIR/ready has all their pids)
         self.stop_by = float("inf")  # when draining: the moment left workers get SIGKILL
         self.drain_timeout_s = drain_timeout_s
         self.procs: dict[int, tuple[subprocess.Popen, float]] = {}  # slot -> (process, start time)
@@ -134,7 +151,17 @@ class Supervisor:
             if time.monotonic() > self.stop_by:
                 for proc, _ in self.procs.values():
                     proc.kill()
+            self.announce()
         return self.status
+
+    def announce(self) -> None:
+        """Log the ready line once every slot's worker serves (and nothing is stopping)."""
+        run_dir = self.env.get("PLANS_RUN_DIR")
+        if not self.ready or run_dir is None or self.stop_by < float("inf") or len(self.procs) < self.count:
+            return
+        if all((Path(run_dir, READY_DIR, str(proc.pid))).exists() for proc, _ in self.procs.values()):
+            log.info("%s", self.ready)
+            self.ready = ""
 
     def reap(self, slot: int, proc: subprocess.Popen, started: float) -> None:
         """A worker exited: after SIGTERM that is the plan; otherwise restart it (at once, or after a backoff when it
@@ -144,13 +171,14 @@ class Supervisor:
         if metrics_dir:  # its live gauges (requests in flight) leave the sums; its counters stay counted
             for path in Path(metrics_dir).glob(f"gauge_live*_{proc.pid}.db"):
                 path.unlink(missing_ok=True)
+        if "PLANS_RUN_DIR" in self.env:  # a pid the kernel hands out again must not look ready
+            Path(self.env["PLANS_RUN_DIR"], READY_DIR, str(proc.pid)).unlink(missing_ok=True)
         code = proc.returncode
         if self.stop_by < float("inf"):
             # Killed by our SIGTERM (-15): it came before the worker's server had taken over the signal (still
             # importing or loading, not listening: on a busy machine the first worker may be ready seconds before
             # the second) or after it had drained, so no request was cut: it stopped as asked, as one that drained.
             if code not in (0, -signal.SIGTERM) and not self.status:  # killed by another signal: negative
-                self.status = code if code > 0 else 1
                 self.status = code if code > 0 else 1
             return
         if code == STARTUP_FAILURE:  # it said it cannot start (a refused graph, a bad setting): no retry helps
@@ -186,12 +214,22 @@ class Supervisor:
         self.forward(signal.SIGTERM, None)
 
 
-def serve(count: int, host: str, port: int, log_level: str, drain_timeout_s: float, threads_set: bool) -> int:
+def serve(
+    count: int,
+    host: str,
+    port: int,
+    log_level: str,
+    drain_timeout_s: float,
+    threads_set: bool,
+    models: list[str],
+    grpc_port: int,
+) -> int:
     """Run `count` workers on host:port (the settings already checked); the supervisor's exit status."""
     holder = hold_port(host, port)
     run_dir = Path(tempfile.mkdtemp(prefix="plans-serve-"))  # mode 0700: this user's workers only
     try:
         (run_dir / "metrics").mkdir()
+        (run_dir / READY_DIR).mkdir()
         env = dict(
             os.environ,
             PROMETHEUS_MULTIPROC_DIR=str(run_dir / "metrics"),
@@ -219,7 +257,8 @@ def serve(count: int, host: str, port: int, log_level: str, drain_timeout_s: flo
             holder.getsockname()[1],
             env.get("PLANS_THREADS", "auto"),
         )
-        return Supervisor(count, argv, env, drain_timeout_s).run()
+        ready = ready_message(host, holder.getsockname()[1], count, models, grpc_port)
+        return Supervisor(count, argv, env, drain_timeout_s, ready).run()
     finally:
         holder.close()
         shutil.rmtree(run_dir, ignore_errors=True)

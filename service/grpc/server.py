@@ -162,6 +162,7 @@ class Servicer:
         async with self.intake.message(read) as body:
             request, raws = await self.runtime.decoder.run(len(body), split_request, body)
             with self.runtime.serving(request.model_name) as (outcome, hold):
+                outcome.protocol, outcome.request_id = "grpc", request.id or None  # for the access line
                 try:
                     return await self._infer(len(body), request, raws, outcome, hold)
                 except asyncio.CancelledError:

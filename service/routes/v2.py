@@ -69,6 +69,7 @@ async def handle_infer(call: Call) -> Reply:
     parsed = await decode_off_loop(
         call.runtime.decoder, len(body), kserve.parse_infer, body, header_length, limit, lease, lease=lease
     )
+    call.outcome.request_id = parsed.id  # for the access line
     parameters = dict(parsed.parameters)
     if parsed.outputs is not None:
         parameters["outputs"] = list(parsed.outputs)

@@ -122,3 +122,35 @@ def test_dockerignore_sends_every_copied_file_and_nothing_else() -> None:
         "bench/__main__.py",
     ):
         assert not sent_to_docker(outside, rules)
+
+
+def test_no_syntax_directive_so_an_offline_build_needs_no_frontend_from_a_registry() -> None:
+    """`# syntax=...` makes BuildKit pull that frontend image before building; the built-in one needs nothing."""
+    directives = [line for line in df.DOCKERFILE.read_text().splitlines() if re.match(r"#\s*syntax\s*=", line, re.I)]
+    assert directives == []
+
+
+def test_home_is_the_volume_the_pod_can_write_under_its_read_only_root() -> None:
+    """The image's user has no home directory: HOME must name one that exists in every base and is writable in
+    the pod (the one emptyDir under readOnlyRootFilesystem)."""
+    home = df.env("runtime")["HOME"]
+    pod = yaml.safe_load((ROOT / "deploy/k8s/deployment.yaml").read_text())["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    assert container["securityContext"]["readOnlyRootFilesystem"] is True
+    writable = {m["mountPath"] for m in container["volumeMounts"] if not m.get("readOnly")}
+    assert home in writable, (home, writable)
+
+
+def test_every_build_arg_is_documented_with_its_default() -> None:
+    text = (ROOT / "deploy/README.md").read_text()
+    for name, default in df.build_args().items():
+        assert f"`{name}`" in text and default in text, name
+
+
+def test_only_the_export_stage_takes_a_torch_index() -> None:
+    """torch is in [train] alone, which only the export stage installs; the runtime's pip never sees its index."""
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert not any(d.startswith("torch") for d in extras["dependencies"])
+    assert any(d.startswith("torch==") for d in extras["optional-dependencies"]["train"])
+    uses = {i.stage for i in df.instructions() if "TORCH_INDEX" in i.args}
+    assert uses == {"export"}

@@ -14,7 +14,7 @@ import numpy as np
 
 TAIL = 0.2  # the share of steps at the end that has to be flat
 Z_975 = 1.96  # normal quantile: a tail holds hundreds of steps, where Student-t's is the same to 2 decimals
-SMOOTH = 50  # steps in the running mean of the figure
+SMOOTH = 100  # steps in the running mean of the figure
 
 
 def read_log(path: Path, key: str = "plan") -> np.ndarray:
@@ -66,18 +66,26 @@ def running_mean(y: np.ndarray, width: int = SMOOTH) -> np.ndarray:
 
 
 def figure_curves(curves: dict[str, np.ndarray], path: Path, tail: float = TAIL) -> None:
-    """The plan loss of every run (running mean over SMOOTH steps), the checked tail shaded."""
+    """The plan loss of every run (running mean over SMOOTH steps), one panel per variant (a run named
+    "VARIANT sSEED"), the checked tail shaded."""
     import matplotlib.pyplot as plt
 
     from model.metrics.figures import save_figure
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    groups: dict[str, dict[str, np.ndarray]] = {}
     for name, y in curves.items():
-        ax.plot(np.arange(SMOOTH, len(y) + 1), running_mean(y), lw=1, label=name)
-    n = max(len(y) for y in curves.values())
-    ax.axvspan((1 - tail) * n, n, color="grey", alpha=0.15, label=f"last {tail:.0%}: the check")
-    ax.set(xlabel="step", ylabel=f"plan loss (m, running mean of {SMOOTH} steps)")
-    ax.legend(fontsize=6, ncol=2)
+        groups.setdefault(name.rsplit(" s", 1)[0], {})[name] = y
+    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), sharey=True, squeeze=False)
+    for ax, (group, runs) in zip(axes[0], groups.items(), strict=True):
+        for name, y in runs.items():
+            ax.plot(np.arange(SMOOTH, len(y) + 1), running_mean(y), lw=0.8, label=name)
+        n = max(len(y) for y in runs.values())
+        ax.axvspan((1 - tail) * n, n, color="grey", alpha=0.15)
+        ax.set_title(f"{group} (last {tail:.0%} shaded: the check)", fontsize=8)
+        ax.set_xlabel("step", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.legend(fontsize=6)
+    axes[0, 0].set_ylabel(f"plan loss (m, running mean of {SMOOTH} steps)", fontsize=7)
     save_figure(fig, path)
 
 

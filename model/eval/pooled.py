@@ -21,7 +21,7 @@ from model.eval.convergence import convergence, figure_curves, read_log
 from model.eval.seeds import t_interval
 from model.metrics.driving import previous_pose
 from model.metrics.measures import NEITHER, horizon_metrics
-from model.metrics.stats import bootstrap, mean_interval
+from model.metrics.stats import bootstrap, mean_interval, ratio_interval
 from model.presets import PlanS, preset_for
 from model.presets.resworld import HOST_PLAN, MAIN, couple, host_plan_metrics
 from model.world import EVAL_SPLIT
@@ -76,13 +76,15 @@ def seed_mean(per_run: dict, variant: str) -> PerScene:
 
 def pooled_table(per_run: dict, host: PerScene, mask: np.ndarray, main: str = MAIN, base: str = NEITHER) -> dict:
     """selection -> metric -> {value, lo, hi} on the scenes of `mask`: every variant pooled over seeds, the host's
-    plan, and `main - base`, the mean of the per-scene differences of the seed means (paired per scene)."""
+    plan, `main - base`, the mean of the per-scene differences of the seed means (paired per scene), and the ratio
+    `main / base` of the pooled means (paired too)."""
     means = {v: seed_mean(per_run, v) for v in dict.fromkeys(v for v, _ in per_run)}
     out = {v: {k: mean_interval(x[mask]) for k, x in m.items()} for v, m in means.items()}
     out[HOST_PLAN] = {k: mean_interval(x[mask]) for k, x in host.items()}
     if main in means and base in means:
         a, b = means[main], means[base]
         out[f"{main} - {base}"] = {k: bootstrap(np.mean, (a[k] - b[k])[mask]) for k in a}
+        out[f"{main} / {base}"] = {k: ratio_interval(a[k][mask], b[k][mask]) for k in a}  # the paper's -42%: 0.58
     return out
 
 

@@ -56,6 +56,7 @@ def test_the_pooled_difference_is_the_mean_of_the_per_scene_seed_means():
     assert every["both"]["collision_3s"]["value"] == pytest.approx(0.5)
     assert every["both - neither"]["collision_3s"]["value"] == pytest.approx(-0.375)
     assert every["host plan"]["collision_3s"]["value"] == pytest.approx(0.5)
+    assert every["both / neither"]["collision_3s"]["value"] == pytest.approx(0.5 / 0.875)
     blind = pooled_table(per_run, host, np.array([True, True, False, False]))
     assert blind["both"]["collision_3s"]["value"] == pytest.approx(0.75)
     assert blind["both - neither"]["collision_3s"]["value"] == pytest.approx(-0.25)

@@ -31,7 +31,8 @@ from bench.soak import Options as SoakOptions
 from bench.soak import request_feeds
 from model.contract import V2_HEADER
 from service import codec
-from service.admission import Admission, Budget, DecodePool
+from service.admission import Admission, Budget
+from service.decode_pool import DecodePool
 from service.shm import Lease, Registry
 from service.shm_region import OPEN_FLAGS, SHM_DIR, Policy
 

@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from bench import graphs, report
+from bench.gpu_engine import BoundEngine, ProviderOptions
 from bench.timing import Budget, summarize, time_calls
 from model.contract import PARITY_TOLERANCE
-from service.engine import CPU, CUDA, TENSORRT, Engine, ProviderOptions
+from service.engine import CPU, CUDA, TENSORRT
 
 BATCHES = (1, 8, 32)
 TOLERANCE = {p: PARITY_TOLERANCE[p] for p in ("fp32", "fp16")}  # the export's parity bounds
@@ -62,7 +63,7 @@ def measure(
 ) -> dict:
     """One provider config at one batch: availability, error against CPU, median and p99."""
     providers, options, bound, precision = CONFIGS[name]
-    engine = Engine(path, providers=(*providers, CPU), options=options, warmup=False)
+    engine = BoundEngine(path, providers=(*providers, CPU), options=options, warmup=False)
     if engine.fallback:
         return {"status": f"unavailable (runs on {engine.provider})"}
     run = (lambda: engine.run_bound(feeds)) if bound else (lambda: engine.run(feeds))

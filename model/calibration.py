@@ -9,13 +9,19 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
+
+from torch import nn
 
 from model.contract import DEFAULT_LAMBDA
 from model.graphs import AnchorScorer
 
-if TYPE_CHECKING:  # the presets import this module
-    from model.presets import PlanS
+
+class PlanS(Protocol):
+    """What calibration reads of a model (model.presets.PlanS): its graphs. A protocol, not an import: the
+    presets import this module."""
+
+    graphs: nn.ModuleDict
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ SOURCE_GRAPHS: dict[str, dict[str, str]] = {  # preset -> cost source -> the gra
 
 # -- graph inputs and outputs --------------------------------------------------------------------------
 INPUT_NAMES = ("bev", "ego", "style", "history", "anchors", "scores", "lam", "semantic", "queries")
+LAMBDA_INPUT = "lam"  # the reward-fusion graphs' per-sample lambda: the `lambda` request parameter on the wire
 OPTIONAL_INPUTS = ("style", "scores")  # style: from history; scores: zeros
 STYLE_OUTPUTS = ("style",)
 SCORER_OUTPUTS = ("cost_logits", "cost_map", "anchor_cost", "fused_scores", "best_anchor")

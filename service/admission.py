@@ -8,26 +8,18 @@ body chunk: a stalled upload ends with 408 and the connection is closed. Health 
 never refused or counted, nor is `/metrics`: they are the reserved budget that a flood of requests cannot take.
 What uvicorn handles outside ASGI (a request's line and headers, an answer's bytes once handed to it) is bounded
 by service/http_protocol.py; an admitted request carries its budget in its scope (`BUDGET_KEY`), so that its
-unsent answer counts against it. `DecodePool` moves the decoding of large bodies off the event loop.
+unsent answer counts against it.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 import re
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
 
+from service.asgi import ASGIApp, Message, Receive, Scope, Send, send_error
 from service.errors import ApiError
-
-Scope = dict[str, Any]
-Message = dict[str, Any]
-Receive = Callable[[], Awaitable[Message]]
-Send = Callable[[Message], Awaitable[None]]
-ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
-T = TypeVar("T")
 
 PROBES = re.compile(r"^/v2/health/(live|ready)$|^/v2/models/[^/]+/ready$|^/metrics$")  # never refused or counted
 INFERENCE = re.compile(r"^/v[12]/models/(?P<model>[^/]+)/(predict|render|infer)$")  # routes that queue work
@@ -79,7 +71,7 @@ class Admission:
         reserved = min(declared_length(scope), self.max_body_bytes)  # the routes never read past the body limit
         refusal = self.budget.refusal(reserved) or self._queue_refusal(scope["path"])
         if refusal is not None:
-            await answer(send, ApiError(503, refusal, {"Retry-After": "1", **CLOSE}))
+            await send_error(send, ApiError(503, refusal, {"Retry-After": "1", **CLOSE}))
             return
         self.budget.requests += 1
         self.budget.bytes += reserved
@@ -97,7 +89,7 @@ class Admission:
         except ApiError as exc:  # raised by the body reader where no route turned it into an answer
             if started:
                 raise
-            await answer(send, exc)
+            await send_error(send, exc)
         finally:
             self.budget.requests -= 1
             self.budget.bytes -= body.held
@@ -157,31 +149,3 @@ def declared_length(scope: Scope) -> int:
         if name == b"content-length":
             return int(value) if value.isdigit() else 0  # uvicorn's parser refuses a malformed length itself
     return 0
-
-
-async def answer(send: Send, exc: ApiError) -> None:
-    """An error answered straight from ASGI: `{"error": ...}` JSON with the error's headers."""
-    body = json.dumps({"error": exc.message}).encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    headers += [(k.lower().encode(), v.encode()) for k, v in exc.headers.items()]
-    await send({"type": "http.response.start", "status": exc.status, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
-
-
-class DecodePool:
-    """Decodes a body of `threshold_bytes` or more in a worker thread, at most `concurrency` at a time.
-
-    The event loop keeps serving (probes included) while a large body is parsed; the semaphore bounds how
-    many large bodies are being expanded into arrays at once. Small bodies decode inline: a thread hop
-    costs more than they do.
-    """
-
-    def __init__(self, threshold_bytes: int, concurrency: int) -> None:
-        self.threshold_bytes = threshold_bytes
-        self._slots = asyncio.Semaphore(concurrency)
-
-    async def run(self, nbytes: int, decode: Callable[..., T], *args: Any) -> T:
-        if nbytes < self.threshold_bytes:
-            return decode(*args)
-        async with self._slots:
-            return await asyncio.to_thread(decode, *args)

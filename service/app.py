@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 from starlette.exceptions import HTTPException
 
 from service import openapi
@@ -72,7 +72,7 @@ def create_app(settings: Settings) -> FastAPI:
         max_body_bytes=settings.max_body_bytes,
         queue_full=app.state.runtime.queue_full,
     )
-    routers = [v1.router, v2.router, v2.infer_router, shm.router, render.router, ops.router]
+    routers = [v2.router, v2.infer_router, shm.router, ops.router]
     openapi.install(app, routers, token_set=settings.api_token is not None)
     # Starlette types a handler as taking any Exception, so one typed for its own class is refused: hence the ignores
     app.add_exception_handler(ApiError, _api_error)  # type: ignore[arg-type]
@@ -94,7 +94,7 @@ class _AfterRefusal(logging.Filter):
         return False
 
 
-async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+async def _api_error(request: Request, exc: ApiError) -> Response:
     return error_response(exc)
 
 
@@ -104,15 +104,13 @@ async def _client_gone(request: Request, exc: Disconnected) -> Response:
     return Response(status_code=CLIENT_GONE)  # nobody is left to read it
 
 
-async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:
-    return JSONResponse(
-        {"error": f"{request.url.path}: {exc.detail}"}, status_code=exc.status_code, headers=exc.headers
-    )
+async def _http_error(request: Request, exc: HTTPException) -> Response:
+    return error_response(ApiError(exc.status_code, f"{request.url.path}: {exc.detail}", dict(exc.headers or {})))
 
 
-async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+async def _validation_error(request: Request, exc: RequestValidationError) -> Response:
     first = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
-    return JSONResponse({"error": f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}"}, status_code=422)
+    return error_response(ApiError(422, f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}"))
 
 
 def create_app_from_env() -> FastAPI:

@@ -16,15 +16,14 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.convert import cast
 from service.errors import ApiError, overloaded
-from service.executor import Executor
-from service.model_api import Job, Params
+from service.protocol.request import Params
+from service.serving import Job, ServingAPI
 
 log = logging.getLogger("plans.batching")
 
@@ -37,10 +36,23 @@ class BatchLimits:
     max_queue_delay_s: float
     queue_limit: int
     timeout_s: float
+    priority_levels: int = 1  # Triton's meaning: level 1 is served first; a request's 0 is default_priority
+    default_priority: int = 1
 
     @classmethod
     def from_settings(cls, s) -> BatchLimits:
-        return cls(s.max_batch_size, s.max_queue_delay_ms / 1000.0, s.queue_limit, s.request_timeout_s)
+        return cls(
+            s.max_batch_size,
+            s.max_queue_delay_ms / 1000.0,
+            s.queue_limit,
+            s.request_timeout_s,
+            s.priority_levels,
+            s.default_priority,
+        )
+
+    def level(self, priority: int) -> int:
+        """A request's priority (0: the default) -> its queue's index, 0 served first."""
+        return (priority or self.default_priority) - 1
 
 
 @dataclass(frozen=True)
@@ -58,21 +70,48 @@ class Answer:
         """The job's own rows: the reply's batch_size."""
         return next(iter(self.arrays.values())).shape[0]
 
-    def outputs(self) -> dict[str, np.ndarray]:
-        """The outputs the request asked for, float outputs in its output dtype."""
-        want = np.dtype(self.params.output_dtype)
-        return {
-            n: cast(self.arrays[n], want) if self.arrays[n].dtype.kind == "f" else self.arrays[n]
-            for n in self.params.outputs
-        }
-
 
 @dataclass(eq=False)
 class Pending:
     job: Job
     future: asyncio.Future
+    level: int = 0  # its priority queue's index (0 is served first)
     enqueued: float = field(default_factory=time.perf_counter)
     queued: bool = True  # still in the queue (False once taken into a batch, timed out or cancelled)
+
+
+class Waiting:
+    """The queued jobs, one FIFO per priority level; iterated (and so taken) highest level first."""
+
+    def __init__(self, levels: int) -> None:
+        self.levels: list[deque[Pending]] = [deque() for _ in range(levels)]
+
+    def __len__(self) -> int:
+        return sum(map(len, self.levels))
+
+    def __iter__(self) -> Iterator[Pending]:
+        return itertools.chain.from_iterable(self.levels)
+
+    def append(self, p: Pending) -> None:
+        self.levels[p.level].append(p)
+
+    def remove(self, p: Pending) -> None:
+        self.levels[p.level].remove(p)
+
+    def head(self) -> Pending:
+        """The oldest job of the highest level that has one (the queue is not empty)."""
+        return next(iter(self))
+
+    def lowest_below(self, level: int) -> Pending | None:
+        """The newest job of the lowest level under `level`: the one shed to make room for a `level` job."""
+        for queue_ in reversed(self.levels[level + 1 :]):
+            if queue_:
+                return queue_[-1]
+        return None
+
+    def only_highest(self) -> bool:
+        """Whether every queued job is of the highest level (none could be shed for any request)."""
+        return not any(self.levels[1:])
 
 
 Outcome = dict[str, np.ndarray] | ApiError  # what the inference thread hands back per job
@@ -80,12 +119,19 @@ BatchObserver = Callable[[int, float, list[dict[str, np.ndarray]]], None]  # (sa
 
 
 class Batcher:
-    """Queue -> batches of equal-key jobs -> `executor.run` on one inference thread -> each job's future."""
+    """Queue -> batches of equal-key jobs -> `api.run` on one inference thread -> each job's future."""
 
-    def __init__(self, executor: Executor, limits: BatchLimits, observe: BatchObserver | None = None) -> None:
-        self.executor, self.limits, self.observe = executor, limits, observe
-        self.name = executor.name
-        self._queue: deque[Pending] = deque()
+    def __init__(
+        self,
+        api: ServingAPI,
+        limits: BatchLimits,
+        observe: BatchObserver | None = None,
+        gauge: Callable[[int], None] | None = None,
+    ) -> None:
+        """`observe` sees every batch run; `gauge` gets the number of queued jobs whenever it changes."""
+        self.api, self.limits, self.observe, self.gauge = api, limits, observe, gauge
+        self.name = api.name
+        self._queue = Waiting(limits.priority_levels)
         self._deadlines: list[tuple[float, int, Pending]] = []  # (loop time, tie-break, pending): a heap
         self._seq = itertools.count()
         self._timer: asyncio.TimerHandle | None = None
@@ -118,32 +164,56 @@ class Batcher:
         for timer in (self._timer, self._collect):
             if timer is not None:
                 timer.cancel()
-        while self._queue:
-            p = self._queue.popleft()
+        for p in list(self._queue):
+            self._queue.remove(p)
             p.queued = False
             if not p.future.done():
                 p.future.set_exception(overloaded(f"{self.name}: the server is shutting down"))
+        self._count()
         if self._running is not None:
             self._idle = self.loop.create_future()
             await self._idle
         self._inbox.put(None)  # the thread ends after it; nobody waits for it on the loop
 
+    def full(self) -> bool:
+        """Whether the queue is full of jobs none of which any request could displace (checked before a body is
+        read: a full queue of lower levels still takes a request of a higher one)."""
+        return len(self._queue) >= self.limits.queue_limit and self._queue.only_highest()
+
     async def submit(self, job: Job) -> Answer:
-        """Queue a job and wait for its answer: 503 when the queue is full, 504 past the timeout."""
+        """Queue a job and wait for its answer: 503 when the queue is full (a job of a lower level is shed for it
+        first, if there is one), 504 past the timeout."""
         if self._stopping:
             raise overloaded(f"{self.name}: the server is shutting down")
+        p = Pending(job, self.loop.create_future(), self.limits.level(job.priority))
         if len(self._queue) >= self.limits.queue_limit:
-            raise overloaded(f"{self.name}: {len(self._queue)} requests queued (queue_limit); retry shortly")
-        p = Pending(job, self.loop.create_future())
+            self._shed(p)
         self._queue.append(p)
         self._watch(p)
         self._dispatch()
+        self._count()
         try:
             return await p.future
         finally:
             if p.queued:  # cancelled (the client went away) before its batch: leave the queue
                 self._queue.remove(p)
                 p.queued = False
+                self._count()
+
+    def _count(self) -> None:
+        if self.gauge is not None:
+            self.gauge(len(self._queue))
+
+    def _shed(self, p: Pending) -> None:
+        """Make room for `p` in a full queue: the newest job of the lowest level below its own gets the 503."""
+        shed = self._queue.lowest_below(p.level)
+        if shed is None:
+            raise overloaded(f"{self.name}: {len(self._queue)} requests queued (queue_limit); retry shortly")
+        self._queue.remove(shed)
+        shed.queued = False
+        shed.future.set_exception(
+            overloaded(f"{self.name}: the queue is full (queue_limit) and a request of higher priority took its place")
+        )
 
     # -- the deadline heap ----------------------------------------------------------------------------
     def _watch(self, p: Pending) -> None:
@@ -156,7 +226,7 @@ class Batcher:
             self._timer = self.loop.call_at(deadline, self._expire)
 
     def _timeout(self, job: Job) -> float:
-        own = job.params.timeout_s
+        own = job.timeout_s
         return min(own, self.limits.timeout_s) if own is not None else self.limits.timeout_s
 
     def _expire(self) -> None:
@@ -171,6 +241,7 @@ class Batcher:
                 limit = self._timeout(p.job)
                 which = "request_timeout_s" if limit == self.limits.timeout_s else "the request's timeout"
                 p.future.set_exception(ApiError(504, f"{self.name}: no answer within {which}={limit:g} s"))
+        self._count()
         if self._deadlines and not self._stopping:
             self._timer = self.loop.call_at(self._deadlines[0][0], self._expire)
 
@@ -179,7 +250,7 @@ class Batcher:
         """Start the next batch if the engine is free and the head's batch is full or its delay is over."""
         if self._running is not None or not self._queue or self._stopping:
             return
-        head = self._queue[0]
+        head = self._queue.head()
         wait = head.enqueued + self.limits.max_queue_delay_s - time.perf_counter()
         if wait > 0 and self._samples(head.job.key) < self.limits.max_batch_size:
             if self._collect is None:
@@ -197,9 +268,10 @@ class Batcher:
         if self._collect is not None:
             self._collect.cancel()
             self._collect = None
-        head = self._queue.popleft()
-        taken, samples, rest = [head], head.job.samples, deque[Pending]()
-        for p in self._queue:
+        head = self._queue.head()
+        self._queue.remove(head)
+        taken, samples, rest = [head], head.job.samples, Waiting(len(self._queue.levels))
+        for p in self._queue:  # highest level first: a batch fills with the most urgent jobs of the head's key
             if p.future.done():  # cancelled a moment ago: its request is leaving
                 p.queued = False
             elif p.job.key == head.job.key and samples + p.job.samples <= self.limits.max_batch_size:
@@ -208,6 +280,7 @@ class Batcher:
             else:
                 rest.append(p)
         self._queue = rest
+        self._count()
         for p in taken:
             p.queued = False
             if p.job.hold is not None:  # the engine reads the job's feeds (maybe shared memory) until it is done
@@ -254,7 +327,7 @@ class Batcher:
     def _run(self, jobs: list[Job]) -> list[Outcome]:
         """One engine call for the jobs; if it fails, each job alone, so that only a failing job gets the error."""
         try:
-            answers: list[Outcome] = list(self.executor.run(jobs))
+            answers: list[Outcome] = list(self.api.run(jobs))
         except Exception as exc:
             if len(jobs) == 1:
                 return [self._failure(exc, jobs[0])]

@@ -30,7 +30,7 @@ from service.drain import Drain, busy_connections, counting_protocol
 from service.engine import select_providers, usable_providers
 from service.http_protocol import Limits, bounded_protocol
 from service.memory import fix_mmap_threshold
-from service.model_api import ModelAPI
+from service.serving import serving_api
 from service.settings import Settings
 
 log = logging.getLogger("plans.cli")
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     try:  # a missing or altered graph is refused here, in one line, rather than once by each worker
         for model in settings.models:
-            ModelAPI(model, settings).check_files(quiet=True)
+            serving_api(model, settings).check_files(quiet=True)
     except Exception as exc:
         log.error("startup refused: %s", exc)
         sys.exit(workers.STARTUP_FAILURE)

@@ -16,13 +16,13 @@ import httpx
 import msgpack
 import numpy as np
 
-from model.contract import INPUT_NAMES, PARAMETERS
+from model.contract import INPUT_NAMES, LAMBDA_INPUT, PARAMETERS
 from service import codec
 from service.errors import ApiError
 
 # keyword -> wire name: `lambda` is a Python keyword, so `lam=` spells it; `**{"lambda": ..}` (load_request) works too
 PARAMETER_NAMES = {"lam": "lambda"} | {p: p for p in PARAMETERS}
-INPUTS = tuple(n for n in INPUT_NAMES if n != "lam")  # lam travels as the `lambda` parameter
+INPUTS = tuple(n for n in INPUT_NAMES if n != LAMBDA_INPUT)  # it travels as the `lambda` parameter
 INPUT_DTYPES = {n: np.dtype(np.uint8 if n == "semantic" else np.float32) for n in INPUTS}  # the contract's
 DEFAULT_URL = "http://127.0.0.1:8000"
 

@@ -12,23 +12,19 @@ cancels it. `service.cli` drives the drain; gRPC counts its calls in `Drain.infl
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import time
-from collections.abc import Awaitable, Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+from service.asgi import ASGIApp, Message, Receive, Scope, Send, send_error
+from service.errors import ApiError
+
 LIVE_PATH = "/v2/health/live"  # liveness stays 200 while draining: the process is alive, just leaving
 FIRST_BYTE = "plans.first_byte_s"  # scope key: time.monotonic() when the request's first byte arrived
-REFUSAL = json.dumps({"error": "server: draining for shutdown; retry (another replica will answer)"}).encode()
-CUT = json.dumps(
-    {"error": "server: shutting down, and this request did not finish within PLANS_DRAIN_TIMEOUT_S; retry"}
-).encode()
-
-Scope = dict[str, Any]
-Receive = Callable[[], Awaitable[dict[str, Any]]]
-Send = Callable[[dict[str, Any]], Awaitable[None]]
+REFUSAL = "server: draining for shutdown; retry (another replica will answer)"
+CUT = "server: shutting down, and this request did not finish within PLANS_DRAIN_TIMEOUT_S; retry"
 
 
 @dataclass
@@ -92,7 +88,7 @@ def busy_connections(connections: Iterable[object]) -> int:
 class DrainGate:
     """ASGI middleware: admits and counts requests; refuses those begun after the drain; answers cut ones 503."""
 
-    def __init__(self, app: Callable[[Scope, Receive, Send], Awaitable[None]], drain: Drain) -> None:
+    def __init__(self, app: ASGIApp, drain: Drain) -> None:
         self.app, self.drain = app, drain
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -104,7 +100,7 @@ class DrainGate:
             return
         started = False
 
-        async def tracked(message: dict[str, Any]) -> None:
+        async def tracked(message: Message) -> None:
             nonlocal started
             started = started or message["type"] == "http.response.start"
             await send(message)
@@ -120,13 +116,6 @@ class DrainGate:
             self.drain.inflight -= 1
 
 
-async def refuse(send: Send, body: bytes) -> None:
+async def refuse(send: Send, message: str) -> None:
     """503 with Retry-After, closing the connection so that a keep-alive client reconnects elsewhere."""
-    headers = [
-        (b"content-type", b"application/json"),
-        (b"content-length", str(len(body)).encode()),
-        (b"retry-after", b"1"),
-        (b"connection", b"close"),
-    ]
-    await send({"type": "http.response.start", "status": 503, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
+    await send_error(send, ApiError(503, message, {"Retry-After": "1", "Connection": "close"}))

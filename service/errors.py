@@ -3,6 +3,8 @@ the one exception for a client that went away before its answer."""
 
 from __future__ import annotations
 
+import orjson
+
 
 class ApiError(Exception):
     """An HTTP status and a message naming the field at fault; answered as JSON `{"error": message}`."""
@@ -12,6 +14,12 @@ class ApiError(Exception):
         self.status = status
         self.message = message
         self.headers = headers or {}
+        self.request_id: object = None  # the refused request's own id, when its protocol had read one
+
+
+def error_content(message: str) -> bytes:
+    """The body of every error answer, whatever the route or layer: `{"error": message}`."""
+    return orjson.dumps({"error": message})
 
 
 def bad_request(message: str) -> ApiError:

@@ -2,8 +2,8 @@
 
 `FastPath` sits inside the app's whole-app middlewares (drain, admission) and in front of FastAPI. It matches
 the three inference paths (POST only) and runs them straight: token check, model lookup, one body buffer,
-decode, infer, encode, send. Everything else (ops routes, OpenAPI, docs, other methods) goes on to FastAPI,
-which still declares the three routes so that its OpenAPI document describes them.
+decode, infer, encode, send; another method on them is a 405. Everything else (ops routes, OpenAPI, docs) goes on
+to FastAPI, which never sees these paths: their OpenAPI entries are declared in `service.openapi` only.
 
 A client that goes away is noticed while its body arrives (the server's receive says `http.disconnect`) and,
 once the body is in, by one task per request that waits on receive for that message and then cancels the
@@ -15,27 +15,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from typing import Any
 
-import orjson
-from starlette.requests import Request
-from starlette.responses import Response
-
-from service.codec import body_too_large
-from service.deps import check_token
+from service.asgi import ASGIApp, Receive, Scope, Send, header_pairs, read_body, send_error, send_response
+from service.auth import check_bearer
 from service.errors import ApiError, Disconnected
-from service.kserve import ascii_count
-from service.model_api import Hold
 from service.runtime import Outcome, Runtime, Served
+from service.shm import Hold
 
 log = logging.getLogger("plans.fastpath")
-
-Scope = MutableMapping[str, Any]
-Receive = Callable[[], Awaitable[MutableMapping[str, Any]]]
-Send = Callable[[dict[str, Any]], Awaitable[None]]
-ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 
 @dataclass(frozen=True)
@@ -79,68 +68,21 @@ class Call:
 Handler = Callable[[Call], Awaitable[Reply]]
 
 
-async def read_body(receive: Receive, declared: str | None, limit: int) -> bytes | bytearray:
-    """One buffer grown as the chunks arrive (413 past `limit`); a lone chunk is kept as it came."""
-    size = int(declared) if declared is not None and ascii_count(declared) else None
-    if size is not None and size > limit:
-        raise body_too_large(size, limit)
-    message = await receive()
-    if message["type"] == "http.disconnect":
-        raise _gone_uploading(0, size)
-    first = message.get("body", b"")
-    if not message.get("more_body", False):  # the common case: the whole body in one message, no copy
-        if len(first) > limit:
-            raise body_too_large(None, limit)
-        return first
-    buf = bytearray()  # grown, not sized up front: zero-filling 64 MiB at once would stall the event loop ~60 ms
-    while True:
-        chunk = message.get("body", b"")
-        if len(buf) + len(chunk) > limit:
-            raise body_too_large(None, limit)
-        buf += chunk  # a large bytearray grows by remapping its pages: no copy of what came before
-        if not message.get("more_body", False):
-            break
-        message = await receive()
-        if message["type"] == "http.disconnect":
-            raise _gone_uploading(len(buf), size)
-    return buf
-
-
-def _gone_uploading(received: int, declared: int | None) -> Disconnected:
-    of = f" of the {declared} declared" if declared is not None else " of a chunked body"
-    return Disconnected(received, f"before its body was complete ({received}{of})")
-
-
-def error_body(exc: ApiError) -> tuple[bytes, list[tuple[bytes, bytes]]]:
-    """`{"error": "..."}` and its headers, as every route answers an error."""
-    content = orjson.dumps({"error": exc.message})
-    return content, [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in exc.headers.items()]
-
-
-async def send_response(
-    send: Send, status: int, content: bytes, media_type: str, headers: list[tuple[bytes, bytes]]
-) -> None:
-    head = [(b"content-type", media_type.encode()), (b"content-length", str(len(content)).encode()), *headers]
-    await send({"type": "http.response.start", "status": status, "headers": head})
-    await send({"type": "http.response.body", "body": content})
-
-
 async def serve(runtime: Runtime, handler: Handler, model: str, scope: Scope, receive: Receive, send: Send) -> None:
     """The one request pipeline of the inference routes: token, model, handler, metrics, response (none to a
     client that went away)."""
     headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
     try:
-        check_token(runtime.settings, headers.get("authorization"))  # before the metrics, as a route dependency was
+        check_bearer(runtime.settings.api_token, headers.get("authorization"))  # before the metrics count it
         with runtime.serving(model) as (outcome, hold):
             call = Call(runtime, runtime.served(model), model, headers, hold, outcome, receive)
             reply = await _watched(handler, call)
     except Disconnected:  # counted and logged by track; nobody is left to read an answer
         return
     except ApiError as exc:
-        content, extra = error_body(exc)
-        await send_response(send, exc.status, content, "application/json", extra)
+        await send_error(send, exc)
         return
-    extra = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in reply.headers.items()]
+    extra = header_pairs(reply.headers)
     extra.append((b"server-timing", outcome.server_timing().encode()))
     await send_response(send, 200, reply.content, reply.media_type, extra)
 
@@ -173,32 +115,24 @@ async def _guarded(handler: Handler, call: Call) -> Reply:
 
 
 class FastPath:
-    """ASGI middleware: POST to an inference path is served here; anything else goes to `app`."""
+    """ASGI middleware: an inference path is served here (POST; another method is a 405); anything else goes to
+    `app`. FastAPI never sees these paths: `service.openapi.INFERENCE_PATHS` documents them."""
 
     def __init__(self, app: ASGIApp, runtime: Runtime, routes: dict[tuple[str, str], Handler]) -> None:
         self.app, self.runtime, self.routes = app, runtime, routes  # routes: (version, action) -> handler
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and scope["method"] == "POST":
-            parts = scope["path"].split("/")  # "", version, "models", model, action
-            if len(parts) == 5 and parts[0] == "" and parts[2] == "models" and parts[3]:
-                handler = self.routes.get((parts[1], parts[4]))
-                if handler is not None:
-                    await serve(self.runtime, handler, parts[3], scope, receive, send)
-                    return
-        await self.app(scope, receive, send)
+        handler = self._handler(scope) if scope["type"] == "http" else None
+        if handler is None:
+            await self.app(scope, receive, send)
+        elif scope["method"] != "POST":
+            message = f"{scope['path']}: method {scope['method']} not allowed; inference takes POST"
+            await send_error(send, ApiError(405, message, {"Allow": "POST"}))
+        else:
+            await serve(self.runtime, handler, scope["path"].split("/")[3], scope, receive, send)
 
-
-async def respond(request: Request, handler: Handler, model: str) -> Response:
-    """The same pipeline for a request that reached FastAPI (an app built without `FastPath` in front)."""
-    sent: list[dict[str, Any]] = []
-
-    async def send(message: dict[str, Any]) -> None:
-        sent.append(message)
-
-    await serve(request.app.state.runtime, handler, model, request.scope, request.receive, send)
-    if not sent:  # the client went away (counted as 499): nobody reads this
-        return Response(status_code=499)
-    start, body = sent
-    headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in start["headers"]}
-    return Response(body["body"], status_code=start["status"], headers=headers)
+    def _handler(self, scope: Scope) -> Handler | None:
+        parts = scope["path"].split("/")  # "", version, "models", model, action
+        if len(parts) == 5 and parts[0] == "" and parts[2] == "models" and parts[3]:
+            return self.routes.get((parts[1], parts[4]))
+        return None

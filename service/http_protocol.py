@@ -20,7 +20,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from typing import Any
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.admission import BUDGET_KEY, Budget
+from service.errors import error_content
 from service.settings import Settings
 
 log = logging.getLogger("plans.http")
@@ -187,7 +187,7 @@ def bounded_protocol(limits: Limits, base: type = HttpToolsProtocol) -> type:
 
         def _answer(self, status: int, message: str) -> None:
             """`{"error": message}` straight on the transport, then close: no request of this reached the app."""
-            body = json.dumps({"error": message}).encode()
+            body = error_content(message)
             head = [f"HTTP/1.1 {status} {REASONS[status]}\r\n".encode()]
             head += [name + b": " + value + b"\r\n" for name, value in self.server_state.default_headers]
             head.append(f"content-type: application/json\r\ncontent-length: {len(body)}\r\n".encode())

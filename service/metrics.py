@@ -69,6 +69,13 @@ class Metrics:
         self.inflight = Gauge(
             "plans_inflight_requests", "Requests being served now", ["model"], registry=r, multiprocess_mode="livesum"
         )
+        self.queued = Gauge(
+            "plans_queued_requests",
+            "Requests waiting in the model's queue (not yet running)",
+            ["model"],
+            registry=r,
+            multiprocess_mode="livesum",
+        )
         self.rate = Gauge(
             "plans_inferences_per_second",
             "Samples per second over the stats window",

@@ -19,6 +19,7 @@ from fastapi.responses import HTMLResponse
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
+from model.contract import COST_SOURCES, OUTPUT_DTYPES, WIRE_DTYPES
 from service.codec import OUTPUT_FORMATS
 from service.deps import require_token
 from service.errors import ApiError
@@ -70,21 +71,59 @@ def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {s: {"model": ErrorBody, "description": STATUS_TEXT[s]} for s in statuses}
 
 
-def _tensor_maps(description: str) -> dict[str, Any]:
-    tensor = {
+def _tensor(lists: str) -> dict[str, Any]:
+    """A v1 tensor: a typed map, or a nested list of numbers (`lists` says when)."""
+    return {
         "oneOf": [
             {
                 "type": "object",
                 "required": ["dtype", "shape", "data"],
                 "properties": {
-                    "dtype": {"enum": ["float32", "float16", "uint8", "int64"]},
+                    "dtype": {"enum": list(WIRE_DTYPES)},
                     "shape": {"type": "array", "items": {"type": "integer"}},
                     "data": {"type": "string", "description": "bytes (msgpack bin) or base64 text (JSON)"},
                 },
             },
-            {"type": "array", "description": "a nested list of numbers (JSON, output_format=list)"},
+            {"type": "array", "description": f"a nested list of numbers ({lists})"},
         ]
     }
+
+
+_REQUEST = {
+    "type": "object",
+    "required": ["inputs"],
+    "properties": {
+        "inputs": {"type": "object", "additionalProperties": _tensor("JSON")},
+        "parameters": {
+            "type": "object",
+            "properties": {
+                "lambda": {"type": "number"},
+                "cost_source": {"enum": list(COST_SOURCES)},
+                "outputs": {"type": "array", "items": {"type": "string"}},
+                "output_dtype": {"enum": list(OUTPUT_DTYPES)},
+            },
+        },
+    },
+}
+V1_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/msgpack": {"schema": _REQUEST}, "application/json": {"schema": _REQUEST}},
+    }
+}
+V2_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"type": "object", "required": ["inputs"]}},
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
+
+
+def _tensor_maps(description: str) -> dict[str, Any]:
+    tensor = _tensor("JSON, output_format=list")
     answer = {
         "type": "object",
         "required": ["model", "outputs", "batch_size", "timing"],
@@ -149,17 +188,62 @@ def v1_predict_body(body: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+async def predict(model: str) -> Response:
+    """Run the model on the body's `inputs` with its `parameters`."""
+    raise NotImplementedError  # documented only: `service.fastpath` answers it (`service.routes.v1.handle`)
+
+
+async def render(model: str) -> Response:
+    """Sample 0 of the request: four channel panels with metre axes and colour bars; anchors coloured by fused score,
+    the chosen one white and the native best (highest input score) cyan; or the predicted waypoints. Past
+    PLANS_RENDER_MAX_ANCHORS (1024) anchors only the chosen, the native best and the highest fused scores are drawn."""
+    raise NotImplementedError  # documented only: `service.routes.render.handle` answers it
+
+
+async def infer(model: str) -> Response:
+    """Inputs as JSON data or binary tails; `lambda`, `cost_source`, `output_dtype` as request parameters."""
+    raise NotImplementedError  # documented only: `service.routes.v2.handle_infer` answers it
+
+
+def inference_routes() -> list[APIRoute]:
+    """The fast path's three operations (`service.fastpath`), declared for the document only: never mounted, so
+    their endpoints never run and the fast path's handlers are the one path of each."""
+    router = APIRouter()
+    png = {200: {"description": "a PNG: a panel per cost channel", "content": {"image/png": {}}}}
+    operations = (
+        ("/v1/models/{model}/predict", predict, "v1", v1_predict_body(V1_BODY), V1_ANSWER),
+        ("/v1/models/{model}/render", render, "render", V1_BODY, png),
+        ("/v2/models/{model}/infer", infer, "v2", V2_BODY, V2_ANSWER),
+    )
+    for path, endpoint, tag, body, answers in operations:
+        router.add_api_route(
+            path,
+            endpoint,
+            methods=["POST"],
+            tags=[tag],
+            response_class=Response,
+            openapi_extra=body,
+            responses=answers | errors(*INFERENCE),
+        )
+    return [r for r in router.routes if isinstance(r, APIRoute)]
+
+
+INFERENCE_PATHS = inference_routes()
+
+
 def guarded_operations(routers: list[APIRouter]) -> set[tuple[str, str]]:
-    """(method, path) of every route behind `require_token`: those of the routers that depend on it."""
+    """(method, path) of every route behind the token: the inference operations and the routes of the routers
+    that depend on `require_token`."""
     locked = [r for r in routers if any(d.dependency is require_token for d in r.dependencies)]
     routes = [route for router in locked for route in router.routes if isinstance(route, APIRoute)]
-    return {(m.lower(), route.path) for route in routes for m in getattr(route, "methods", ())}
+    return {(m.lower(), route.path) for route in [*routes, *INFERENCE_PATHS] for m in route.methods or ()}
 
 
 def document(app: FastAPI, guarded: set[tuple[str, str]]) -> dict[str, Any]:
-    """The app's OpenAPI document: FastAPI's, without its never-used validation-error model, plus the bearer
-    scheme on the `guarded` operations (empty when no token is set)."""
-    doc = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
+    """The app's OpenAPI document: FastAPI's with the fast path's operations, without its never-used
+    validation-error model, plus the bearer scheme on the `guarded` operations (empty when no token is set)."""
+    routes = [*app.routes, *INFERENCE_PATHS]
+    doc = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=routes)
     for path, operations in doc["paths"].items():
         for method, operation in operations.items():
             default = operation["responses"].get("422", {}).get("content", {}).get("application/json", {})

@@ -7,18 +7,17 @@ import logging
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
-import numpy as np
-
-from service.admission import DecodePool
-from service.batching import Answer, Batcher, BatchLimits
+from service.batching import Batcher, BatchLimits
+from service.decode_pool import DecodePool
 from service.errors import CLIENT_GONE, ApiError, Disconnected, overloaded
 from service.logs import access
 from service.metrics import Metrics
-from service.model_api import Hold, ModelAPI
+from service.protocol.request import Request
+from service.serving import Arrays, ServingAPI, serving_api
 from service.settings import Settings
-from service.shm import Lease, Registry
+from service.shm import Hold, Lease, Registry
 
 log = logging.getLogger("plans.runtime")
 
@@ -27,7 +26,7 @@ log = logging.getLogger("plans.runtime")
 class Served:
     """One model as served: its seam and its batcher."""
 
-    api: ModelAPI
+    api: ServingAPI
     batcher: Batcher
 
 
@@ -73,9 +72,9 @@ class Runtime:
         """Load and warm the engines (in a thread: the loop keeps answering health checks), then go ready."""
         limits = BatchLimits.from_settings(self.settings)
         for name in self.settings.models:
-            api = ModelAPI(name, self.settings)
+            api = serving_api(name, self.settings)
             await asyncio.to_thread(api.setup)
-            batcher = Batcher(api.executor, limits, self.metrics.batch_observer(name))
+            batcher = Batcher(api, limits, self.metrics.batch_observer(name), self.metrics.queued.labels(name).set)
             batcher.start()
             self.models[name] = Served(api, batcher)
         self.ready = True
@@ -106,9 +105,10 @@ class Runtime:
         return ", ".join(sorted({m.api.provider for m in self.models.values()}))
 
     def queue_full(self, model: str) -> bool:
-        """Whether `model`'s queue is at its limit now (read before a body is: admission refuses early)."""
+        """Whether `model`'s queue is full of jobs no request could displace (read before a body is: admission
+        refuses early)."""
         served = self.models.get(model)
-        return served is not None and served.batcher.queued >= self.settings.queue_limit
+        return served is not None and served.batcher.full()
 
     def served(self, model: str) -> Served:
         """The served model named in the path: 404 if unknown, 503 while loading."""
@@ -118,29 +118,17 @@ class Runtime:
             raise overloaded(f"model: {model} is still loading")
         return self.models[model]
 
-    async def infer(
-        self,
-        served: Served,
-        arrays: dict[str, np.ndarray],
-        parameters: object,
-        outcome: Outcome,
-        hold: Hold | None = None,
-        outputs: tuple[str, ...] | None = None,
-        timeout_s: float | None = None,
-    ) -> Answer:
-        """Decode, queue, answer: the one pipeline step every inference route shares. The answer carries the
-        request's parameters; `hold` (the request's shared-memory lease) lasts while a batch still reads the job;
-        `timeout_s` is the request's own deadline."""
-        params = served.api.parse_parameters(parameters)
-        if outputs is not None:
-            params = replace(params, outputs=outputs)
-        if timeout_s is not None:
-            params = replace(params, timeout_s=timeout_s)
-        job = served.api.decode(arrays, params)
+    async def infer(self, served: Served, request: Request, outcome: Outcome, hold: Hold) -> tuple[Arrays, int]:
+        """decode -> queue -> predict -> encode, the one pipeline of every protocol: the outputs the request asked
+        for (in its output dtype) and its own rows. `hold` (the request's shared-memory lease) lasts while a batch
+        still reads the job."""
+        if request.id is not None:
+            outcome.request_id = str(request.id)
+        job = served.api.decode(request)
         job.hold = hold
         answer = await served.batcher.submit(job)
         outcome.queue_s, outcome.compute_s = answer.queue_s, answer.compute_s
-        return answer
+        return served.api.encode(answer.arrays, request.params), answer.samples
 
     @contextmanager
     def serving(self, model: str) -> Iterator[tuple[Outcome, Hold]]:
@@ -165,6 +153,8 @@ class Runtime:
             yield outcome
         except ApiError as exc:
             self.metrics.request_done(label, exc.status, outcome.total_s)
+            if outcome.request_id is None and exc.request_id is not None:
+                outcome.request_id = str(exc.request_id)
             access(label, exc.status, outcome)
             raise
         except Disconnected as exc:

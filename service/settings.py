@@ -51,6 +51,12 @@ class Settings(BaseSettings):
         description="longest wait for a batch to fill; 0: take what queued while the engine was busy",
     )
     queue_limit: int = Field(256, ge=1, description="requests waiting per model before 503")
+    priority_levels: int = Field(
+        2, ge=1, le=16, description="request priority levels (V2 `priority`: 1 is served first, and shed last)"
+    )
+    default_priority: int = Field(
+        2, ge=1, le=16, description="the level of a request without a priority (at most priority_levels)"
+    )
     request_timeout_s: float = Field(10.0, gt=0.0, description="a request waiting longer gets 504")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="largest request body (413 above)")
     max_inflight_bytes: int | None = Field(
@@ -197,6 +203,15 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"PLANS_MAX_INFLIGHT_BYTES ({self.max_inflight_bytes}) must be at least "
                 f"PLANS_MAX_BODY_BYTES ({self.max_body_bytes}), or the largest body is never admitted"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _default_priority_is_a_level(self) -> Settings:
+        if self.default_priority > self.priority_levels:
+            raise ValueError(
+                f"PLANS_DEFAULT_PRIORITY ({self.default_priority}) must be one of the "
+                f"PLANS_PRIORITY_LEVELS ({self.priority_levels}) levels"
             )
         return self
 

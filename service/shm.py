@@ -254,7 +254,7 @@ class Lease:
         self.held: dict[str, Region] = {}
         self.over = False  # released: the request has ended
         self.read_bytes = 0  # read from regions so far, for this request's inputs
-        self.loop_thread: int | None = None  # set by service.deps.decode_off_loop: reads there may not be large
+        self.loop_thread: int | None = None  # set by service.decode_pool.DecodePool.run: reads there may not be large
 
     def budget(self, field: str, size: int) -> None:
         """Count `size` more bytes of this request's shared-memory inputs before a byte is read or allocated: 413
@@ -315,3 +315,18 @@ class Lease:
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+class Hold:
+    """A request's shared-memory lease, released once neither the request nor a running batch still needs it."""
+
+    def __init__(self, lease: Lease) -> None:
+        self.lease, self.holders = lease, 1  # the request itself
+
+    def acquire(self) -> None:
+        self.holders += 1
+
+    def release(self) -> None:
+        self.holders -= 1
+        if self.holders == 0:
+            self.lease.__exit__(None, None, None)

@@ -18,33 +18,30 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import hmac
 import logging
 import weakref
 from collections.abc import Awaitable, Callable
-from importlib.metadata import version
 from typing import Any
 
 import grpc
 
-from service import kserve
+from service import metadata
 from service.admission import Budget
+from service.auth import SHM_TOKEN_HEADER, check_bearer, check_shm_token
 from service.drain import Drain
 from service.errors import ApiError, Disconnected, bad_request, overloaded
-from service.grpc import codec
 from service.grpc.admission import Intake
 from service.grpc.messages import SERVICE, message, rpc_types
 from service.grpc.status import code_for
 from service.grpc.wire import split_request
-from service.model_api import Hold
+from service.protocol.grpc import from_grpc, to_grpc
 from service.runtime import Outcome, Runtime
-from service.shm import DISABLED, Registry
+from service.shm import DISABLED, Hold, Registry
 
 log = logging.getLogger("plans.grpc")
-VERSION = version("plans")
 STOP_GRACE_S = 1.0  # on shutdown: how long calls in flight may take (the HTTP drain has waited already)
 DEADLINE_SLACK_S = 0.25  # see _why_cancelled
-SHM_TOKEN_KEY = "plans-shm-token"  # the metadata key of PLANS_SHM_TOKEN: HTTP's Plans-Shm-Token header, lower case
+SHM_TOKEN_KEY = SHM_TOKEN_HEADER.lower()  # the metadata key of PLANS_SHM_TOKEN (gRPC metadata keys are lower case)
 Handler = Callable[[Any, Any, grpc.aio.ServicerContext], Awaitable[Any]]  # a method: (self, request, context)
 SERVICERS: weakref.WeakKeyDictionary[grpc.aio.Server, Servicer] = weakref.WeakKeyDictionary()  # each server's
 
@@ -90,23 +87,13 @@ class Servicer:
         self.stopping = False  # set on shutdown: calls cancelled from then on are not the clients' doing
 
     def check_token(self, context: grpc.aio.ServicerContext) -> None:
-        """UNAUTHENTICATED unless the `authorization: Bearer <api_token>` metadata matches (constant-time)."""
-        token = self.runtime.settings.api_token
-        if token is None:
-            return
-        scheme, _, value = _metadata(context, "authorization").partition(" ")
-        matches = hmac.compare_digest(value.strip().encode(), token.get_secret_value().encode())
-        if scheme.lower() != "bearer" or not matches:
-            raise ApiError(401, "authorization: missing or wrong bearer token (send `authorization: Bearer <token>`)")
+        """UNAUTHENTICATED unless the `authorization: Bearer <api_token>` metadata matches (service.auth)."""
+        check_bearer(self.runtime.settings.api_token, _metadata(context, "authorization"), "authorization")
 
     def check_shm_token(self, context: grpc.aio.ServicerContext) -> None:
-        """UNAUTHENTICATED unless the `plans-shm-token` metadata matches PLANS_SHM_TOKEN (constant-time), as the
-        HTTP shared-memory routes check their header; nothing to check without one."""
-        token = self.runtime.settings.shm_token
-        if token is None:
-            return
-        if not hmac.compare_digest(_metadata(context, SHM_TOKEN_KEY).encode(), token.get_secret_value().encode()):
-            raise ApiError(401, f"{SHM_TOKEN_KEY}: missing or wrong shared-memory token (PLANS_SHM_TOKEN)")
+        """UNAUTHENTICATED unless the `plans-shm-token` metadata matches PLANS_SHM_TOKEN, as the HTTP shared-memory
+        routes check their header; nothing to check without one."""
+        check_shm_token(self.runtime.settings.shm_token, _metadata(context, SHM_TOKEN_KEY), SHM_TOKEN_KEY)
 
     # -- health and metadata -------------------------------------------------------------------------
     @guarded(authorized=False)
@@ -130,21 +117,15 @@ class Servicer:
 
     @guarded(authorized=False)
     async def ServerMetadata(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
-        shm = ["system_shared_memory"] if self.runtime.shm is not None else []
-        extensions = ["binary_tensor_data", "parameters", *shm]
-        return message("ServerMetadataResponse")(name="plans", version=VERSION, extensions=extensions)
+        return message("ServerMetadataResponse")(**metadata.server(self.runtime))
 
     @guarded(authorized=True)
     async def ModelMetadata(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
-        """Every input any cost source takes and every output, as the HTTP metadata lists them."""
-        api = self.runtime.served(request.name).api
-        return message("ModelMetadataResponse")(
-            name=request.name,
-            versions=["1"],
-            platform="onnxruntime_onnx",
-            inputs=[kserve.tensor_metadata(s) for s in api.input_specs().values()],
-            outputs=[kserve.tensor_metadata(s) for s in api.output_specs().values()],
-        )
+        """Every input any cost source takes and every output, as the HTTP metadata lists them (the message has no
+        parameters field)."""
+        fields = metadata.model(request.name, self.runtime.served(request.name).api)
+        del fields["parameters"]
+        return message("ModelMetadataResponse")(**fields)
 
     # -- inference -----------------------------------------------------------------------------------
     @guarded(authorized=True)
@@ -176,13 +157,10 @@ class Servicer:
         if runtime.queue_full(model):  # before the decoding, as HTTP's admission asks before the body is read
             n = runtime.settings.queue_limit
             raise overloaded(f"model: the {model} queue is full (queue_limit={n}, PLANS_QUEUE_LIMIT); retry shortly")
-        limit = runtime.settings.max_body_bytes
-        parsed = await runtime.decoder.run(nbytes, codec.decode, request, raws, limit, hold.lease)  # outputs leased
-        parameters = dict(parsed.parameters)
-        if parsed.outputs is not None:
-            parameters["outputs"] = list(parsed.outputs)
-        answer = await runtime.infer(served, parsed.arrays, parameters, outcome, hold, timeout_s=parsed.timeout_s)
-        return codec.encode(model, parsed, answer.outputs(), outcome.timing(), hold.lease)
+        limit, lease = runtime.settings.max_body_bytes, hold.lease
+        decoded = await runtime.decoder.run(nbytes, from_grpc, request, raws, served.api, limit, lease, lease=lease)
+        outputs, _ = await runtime.infer(served, decoded, outcome, hold)
+        return to_grpc(model, decoded, outputs, outcome.timing(), lease)
 
     # -- system shared memory ------------------------------------------------------------------------
     def registry(self) -> Registry:

@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
+from service import metadata
 from service.deps import RuntimeDep
-from service.model_api import ModelAPI
 from service.openapi import errors
 
 router = APIRouter(tags=["ops"])
@@ -29,9 +29,4 @@ async def stats(runtime: RuntimeDep) -> dict[str, dict[str, float | int | str]]:
 async def models(runtime: RuntimeDep) -> dict[str, object]:
     """The served models, their cost sources (and their calibration where rewards are fused), whether the server
     is ready."""
-    return {"ready": runtime.ready, "models": {n: model_summary(s.api) for n, s in runtime.models.items()}}
-
-
-def model_summary(api: ModelAPI) -> dict[str, object]:
-    calibration = {"cost_calibration": api.calibration} if api.calibration else {}
-    return {"cost_sources": list(api.sources), "provider": api.provider, **calibration}
+    return {"ready": runtime.ready, "models": {n: metadata.summary(s.api) for n, s in runtime.models.items()}}

@@ -4,12 +4,12 @@ when set, as Triton's `--http-restricted-api`; 400 unless `PLANS_SHARED_MEMORY=t
 
 from __future__ import annotations
 
-import hmac
-
 from fastapi import APIRouter, Depends, Request, Response
 
 from service import codec
-from service.deps import Authorized, RuntimeDep, read_body
+from service.asgi import read_body
+from service.auth import SHM_TOKEN_HEADER, check_shm_token
+from service.deps import Authorized, RuntimeDep
 from service.errors import ApiError, bad_request
 from service.openapi import errors
 from service.runtime import Runtime
@@ -17,17 +17,11 @@ from service.shm import DISABLED, Registry
 
 PREFIX = "/v2/systemsharedmemory"
 MAX_REGISTER_BYTES = 4096
-TOKEN_HEADER = "Plans-Shm-Token"
 
 
 async def require_shm_token(request: Request, runtime: RuntimeDep) -> None:
-    """401 unless the `Plans-Shm-Token` header matches `PLANS_SHM_TOKEN` (constant-time); no-op without one."""
-    token = runtime.settings.shm_token
-    if token is None:
-        return
-    given = request.headers.get(TOKEN_HEADER, "")
-    if not hmac.compare_digest(given.encode(), token.get_secret_value().encode()):
-        raise ApiError(401, f"{TOKEN_HEADER}: missing or wrong shared-memory token")
+    """401 unless the `Plans-Shm-Token` header matches `PLANS_SHM_TOKEN`; no-op without one."""
+    check_shm_token(runtime.settings.shm_token, request.headers.get(SHM_TOKEN_HEADER))
 
 
 router = APIRouter(tags=["v2 shared memory"], dependencies=[*Authorized, Depends(require_shm_token)])
@@ -55,7 +49,8 @@ async def register(name: str, request: Request, runtime: RuntimeDep) -> Response
     """Open the POSIX shared-memory object of `{"key", "offset", "byte_size"[, "read_only"]}` as region `name`
     (403 for a key outside PLANS_SHM_KEY_PREFIX or an object of another user)."""
     regions = registry(runtime)
-    regions.register(name, register_body(await read_body(request, MAX_REGISTER_BYTES)))
+    body = await read_body(request.receive, request.headers.get("content-length"), MAX_REGISTER_BYTES)
+    regions.register(name, register_body(body))
     return Response(status_code=200)
 
 

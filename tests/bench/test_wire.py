@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from bench import graphs, wire
-from service import codec, kserve
+from service import codec
+from service.protocol.v2 import from_v2
+from tests.helpers.parameters import Recorded
 
 
 def test_v1_bodies_round_trip_through_the_service_codec(tiny_wote):
@@ -24,8 +26,9 @@ def test_v2_body_parses_with_the_service_v2_codec(tiny_wote):
     body = wire.v2_body(feeds, ["fused_scores", "best_anchor"])
     name, _, length = body.header.partition(": ")
     assert name == wire.V2_HEADER
-    parsed = kserve.parse_infer(body.data, length, 1 << 30)
+    model = Recorded()
+    parsed = from_v2(body.data, length, model, 1 << 30)
     inputs, params = wire.split_feeds(feeds)
-    assert dict(parsed.parameters) == params and set(parsed.outputs) == {"fused_scores", "best_anchor"}
+    assert model.parameters == params and set(model.outputs or ()) == {"fused_scores", "best_anchor"}
     for n, a in inputs.items():
         np.testing.assert_array_equal(parsed.arrays[n], a)

@@ -93,3 +93,23 @@ def test_pod_runs_as_the_image_user() -> None:
     (user,) = [line.split()[1] for line in dockerfile if line.startswith("USER ")]
     assert user == f"{pod['securityContext']['runAsUser']}:{pod['securityContext']['runAsGroup']}"
     assert pod["securityContext"]["runAsNonRoot"] is True
+
+
+def test_the_keda_example_scales_the_deployment_on_the_queued_gauge() -> None:
+    """deploy/keda/scaledobject.yaml: it targets the Deployment these manifests define and queries a gauge the
+    service exports (the name as service.metrics registers it), within the HPA's replica range."""
+    from service.metrics import Metrics
+
+    scaled = yaml.safe_load((K8S.parent / "keda" / "scaledobject.yaml").read_text())
+    res = manifests()
+    assert (scaled["apiVersion"], scaled["kind"]) == ("keda.sh/v1alpha1", "ScaledObject")
+    target = scaled["spec"]["scaleTargetRef"]
+    assert (target["kind"], target["name"]) == ("Deployment", res["Deployment"]["metadata"]["name"])
+    (trigger,) = scaled["spec"]["triggers"]
+    assert trigger["type"] == "prometheus" and "plans_queued_requests" in trigger["metadata"]["query"]
+    assert Metrics(["wote"], 60.0).queued._name == "plans_queued_requests"
+    hpa = res["HorizontalPodAutoscaler"]["spec"]
+    assert (scaled["spec"]["minReplicaCount"], scaled["spec"]["maxReplicaCount"]) == (
+        hpa["minReplicas"],
+        hpa["maxReplicas"],
+    )

@@ -41,6 +41,8 @@ def pip_targets(stage: str) -> list[str]:
     for i in df.stage(stage):
         for command in i.args.split("&&") if i.keyword == "RUN" else []:
             words = shlex.split(command)
+            while words and "=" in words[0] and not words[0].startswith("-"):  # VAR=value before the command
+                words = words[1:]
             if words[:2] != ["pip", "install"]:
                 continue
             rest = iter(words[2:])

@@ -23,7 +23,7 @@ from model.eval.calibrate import VALID_SPLIT, collect, collect_regimes, fit_scal
 from model.examples import example_inputs
 from model.presets import PlanS
 from model.world.expert import REGIMES
-from service.model_api import ModelAPI
+from service.serving import serving_api
 from service.settings import Settings
 from tests.model.world_fixtures import tiny_wote
 
@@ -105,7 +105,7 @@ def test_exported_rule_graph_computes_with_the_calibration_and_records_its_lambd
 def test_service_serves_each_sources_calibrated_lambda_unless_the_request_names_one(exported):
     _, out = exported
     settings = Settings(model_dir=out, providers=["CPUExecutionProvider"], threads=1, grpc_port=0, warmup=False)
-    api = ModelAPI("wote", settings)
+    api = serving_api("wote", settings)
     api.setup()
     for source, cal in FITTED.items():
         assert api.parse_parameters({"cost_source": source}).lam == cal.default_lambda

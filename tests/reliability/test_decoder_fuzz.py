@@ -18,9 +18,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from service import codec, kserve
+from model.contract import PARAMETERS
+from service import codec
+from service.dtypes import NUMPY_TO_V2, V2_TO_NUMPY
 from service.errors import ApiError
-from service.model_api import PARAMETERS, ModelAPI
+from service.protocol.v1 import from_v1
+from service.protocol.v2 import from_v2
+from service.serving import ServingAPI
 from tests.helpers.fuzz import FAST, FULL, fuzz
 from tests.helpers.tiny import TINY, make_inputs
 
@@ -41,20 +45,16 @@ def outcome(call) -> str:
     return "ok"
 
 
-def run_v1(api: ModelAPI, body: bytes, fmt: str) -> None:
+def run_v1(api: ServingAPI, body: bytes, fmt: str) -> None:
     """The v1 route's decoding, then the engine on whatever was accepted."""
-    inputs, parameters = codec.request_parts(codec.load_body(body, fmt))
-    arrays = codec.decode_inputs(inputs, LIMIT)
-    job = api.decode(arrays, api.parse_parameters(parameters))
-    api.executor.run([job])
+    request = from_v1(body, fmt, None, api, LIMIT)
+    api.run([api.decode(request)])
 
 
-def run_v2(api: ModelAPI, body: bytes, header_length: str | None) -> None:
+def run_v2(api: ServingAPI, body: bytes, header_length: str | None) -> None:
     """The V2 route's decoding, then the engine on whatever was accepted."""
-    parsed = kserve.parse_infer(body, header_length, LIMIT)
-    parameters = dict(parsed.parameters) | ({"outputs": list(parsed.outputs)} if parsed.outputs is not None else {})
-    job = api.decode(parsed.arrays, api.parse_parameters(parameters))
-    api.executor.run([job])
+    request = from_v2(body, header_length, api, LIMIT)
+    api.run([api.decode(request)])
 
 
 # -- strategies -------------------------------------------------------------------------------------
@@ -132,7 +132,7 @@ def v2_bodies(draw, model: str) -> tuple[bytes, str | None]:
     for name, arr in make_inputs(TINY[model], batch=2).items():
         if not clean and draw(st.integers(0, 9)) == 0:
             continue
-        spec = {"name": name, "shape": list(arr.shape), "datatype": kserve.NUMPY_TO_V2[arr.dtype.name]}
+        spec = {"name": name, "shape": list(arr.shape), "datatype": NUMPY_TO_V2[arr.dtype.name]}
         if draw(st.booleans()):
             data = arr.tobytes()
             spec["parameters"] = {
@@ -155,7 +155,7 @@ def v2_bodies(draw, model: str) -> tuple[bytes, str | None]:
                     {
                         "name": st.sampled_from(["ego", "bev", "x"]),
                         "shape": st.lists(dims(st.integers()), max_size=5),
-                        "datatype": st.sampled_from([*kserve.V2_TO_NUMPY, "BYTES", "FP64"]) | values(st.integers()),
+                        "datatype": st.sampled_from([*V2_TO_NUMPY, "BYTES", "FP64"]) | values(st.integers()),
                         "parameters": st.fixed_dictionaries({"binary_data_size": dims(st.integers())})
                         | values(st.integers()),
                     }

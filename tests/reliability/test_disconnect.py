@@ -20,8 +20,8 @@ import pytest
 import tritonclient.grpc as tg
 from prometheus_client.parser import text_string_to_metric_families
 
-from service import kserve
 from service.engine import Engine
+from service.routes import v2 as v2_routes
 from tests.helpers.engine import held_engine
 from tests.helpers.grpc_pair import grpc_failure, serve_both, tensors
 from tests.helpers.net import Upload, serve
@@ -176,7 +176,7 @@ def test_a_client_gone_while_its_body_decodes_in_a_thread_leaves_no_region_lease
     http = shm_url.removeprefix("http://")
     arrays, _ = body(5)
     memory = shared_memory.SharedMemory(unique("dec"), create=True, size=sum(a.nbytes for a in arrays.values()))
-    entered, go, real = threading.Event(), threading.Event(), kserve.parse_infer
+    entered, go, real = threading.Event(), threading.Event(), v2_routes.from_v2
 
     def parse_when_told(*args):
         entered.set()
@@ -200,7 +200,7 @@ def test_a_client_gone_while_its_body_decodes_in_a_thread_leaves_no_region_lease
             }
             for name, arr in arrays.items()
         ]
-        monkeypatch.setattr(kserve, "parse_infer", parse_when_told)
+        monkeypatch.setattr(v2_routes, "from_v2", parse_when_told)
         before = count(http, "499")
         upload = Upload(urlsplit(shm_url).port, json.dumps({"inputs": specs}).encode(), "/v2/models/wote/infer")
         upload.send()

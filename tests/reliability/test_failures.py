@@ -17,7 +17,8 @@ from service.app import create_app
 from service.batching import Batcher, BatchLimits
 from service.engine import Engine
 from service.errors import ApiError
-from service.model_api import ModelAPI, Params
+from service.protocol.request import Params, Request
+from service.serving import ServingAPI, serving_api
 from tests.helpers.reference import direct
 from tests.helpers.tiny import make_inputs, make_settings
 from tests.helpers.wire import outputs_of, post
@@ -60,13 +61,13 @@ def test_a_poisoned_request_gets_500_and_its_batch_mates_200_over_http(tiny):
 
 @pytest.fixture(scope="module")
 def api(tiny):
-    api = ModelAPI("wote", make_settings(tiny, max_batch_size=8))
+    api = serving_api("wote", make_settings(tiny, max_batch_size=8))
     api.setup()
     return api
 
 
-def job(api: ModelAPI, tiny, seed: int):
-    return api.decode(make_inputs(tiny.configs["wote"], batch=1, seed=seed), Params(outputs=("fused_scores",)))
+def job(api: ServingAPI, tiny, seed: int):
+    return api.decode(Request(make_inputs(tiny.configs["wote"], batch=1, seed=seed), Params(outputs=("fused_scores",))))
 
 
 def test_stop_answers_the_batch_in_flight_and_503s_the_queued_ones_without_blocking_the_loop(api, tiny):
@@ -83,7 +84,7 @@ def test_stop_answers_the_batch_in_flight_and_503s_the_queued_ones_without_block
     first, later = job(api, tiny, 1), [job(api, tiny, s) for s in (2, 3)]
 
     async def scenario():
-        batcher = Batcher(api.executor, limits)
+        batcher = Batcher(api, limits)
         batcher.start()
         running = asyncio.create_task(batcher.submit(first))
         await asyncio.to_thread(entered.wait, 10)  # the lone job went to the engine at once; it is blocked there

@@ -22,9 +22,9 @@ import uvicorn
 
 from bench.server import free_port
 from model.manifest import write_manifest
-from service import runtime as runtime_module
 from service.app import create_app
 from service.engine import Engine
+from service.serving import ServingAPI
 from tests.helpers.net import free_socket
 from tests.helpers.tiny import make_settings
 
@@ -90,8 +90,8 @@ def test_plans_serve_refuses_to_start_on_a_missing_truncated_or_altered_graph(ti
 
 def test_ready_only_once_every_graph_is_loaded_and_warm(tiny, monkeypatch):
     release, warmed = threading.Event(), []
-    setup = runtime_module.ModelAPI.setup
-    monkeypatch.setattr(runtime_module.ModelAPI, "setup", lambda api: (release.wait(30), setup(api)))
+    setup = ServingAPI.setup
+    monkeypatch.setattr(ServingAPI, "setup", lambda api: (release.wait(30), setup(api)))
     run = Engine.run
     monkeypatch.setattr(
         Engine, "run", lambda self, feeds, outputs=None: (warmed.append(self.path.stem), run(self, feeds, outputs))[1]

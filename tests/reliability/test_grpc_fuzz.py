@@ -12,10 +12,11 @@ import tritonclient.grpc.service_pb2 as triton_pb2
 from hypothesis import given
 from hypothesis import strategies as st
 
-from service import kserve
+from service.dtypes import NUMPY_TO_V2
 from service.errors import ApiError
-from service.grpc import codec, wire
-from service.model_api import ModelAPI
+from service.grpc import wire
+from service.protocol.grpc import from_grpc
+from service.serving import ServingAPI
 from service.shm import Lease
 from tests.helpers.fuzz import FAST, FULL, fuzz
 from tests.helpers.tiny import TINY, make_inputs
@@ -75,7 +76,7 @@ def requests(draw, model: str) -> bytes:
     for name, arr in make_inputs(TINY[model], batch=draw(st.integers(1, 2))).items():
         if fault(10):
             continue
-        datatype = draw(OTHER_TYPES) if fault(10) else kserve.NUMPY_TO_V2[arr.dtype.name]
+        datatype = draw(OTHER_TYPES) if fault(10) else NUMPY_TO_V2[arr.dtype.name]
         shape = draw(st.lists(st.integers(-2, 40), max_size=5)) if fault(10) else list(arr.shape)
         tensor = message.inputs.add(name="ego" if fault(20) else name, datatype=datatype, shape=shape)
         if typed:
@@ -94,13 +95,12 @@ def requests(draw, model: str) -> bytes:
     return message.SerializeToString()
 
 
-def run(api: ModelAPI, message: bytes) -> str:
+def run(api: ServingAPI, message: bytes) -> str:
     """The ModelInfer path's decoding, then the engine; 'ok' or the ApiError's 4xx status."""
     try:
         request, raws = wire.split_request(message)
-        parsed = codec.decode(request, raws, LIMIT, Lease(None))
-        parameters = dict(parsed.parameters) | ({"outputs": list(parsed.outputs)} if parsed.outputs is not None else {})
-        api.executor.run([api.decode(parsed.arrays, api.parse_parameters(parameters))])
+        decoded = from_grpc(request, raws, api, LIMIT, Lease(None))
+        api.run([api.decode(decoded)])
     except ApiError as exc:
         assert 400 <= exc.status < 500, f"{exc.status}: {exc.message}"
         return str(exc.status)
@@ -145,10 +145,10 @@ def test_accepted_raw_inputs_are_the_bytes_sent(apis, n):
         arrays = make_inputs(TINY["wote"], batch=1, seed=seed)
         message = triton_pb2.ModelInferRequest(model_name="wote")
         for name, arr in arrays.items():
-            message.inputs.add(name=name, datatype=kserve.NUMPY_TO_V2[arr.dtype.name], shape=list(arr.shape))
+            message.inputs.add(name=name, datatype=NUMPY_TO_V2[arr.dtype.name], shape=list(arr.shape))
             message.raw_input_contents.append(arr.tobytes())
         request, raws = wire.split_request(message.SerializeToString())
-        parsed = codec.decode(request, raws, LIMIT, Lease(None))
+        parsed = from_grpc(request, raws, apis["wote"], LIMIT, Lease(None))
         for name, arr in arrays.items():
             np.testing.assert_array_equal(parsed.arrays[name], arr)
 

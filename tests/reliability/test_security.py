@@ -15,7 +15,8 @@ from urllib.parse import quote
 import pytest
 from fastapi.testclient import TestClient
 
-from service import codec, deps
+from service import auth as service_auth
+from service import codec
 from service.app import create_app
 from tests.helpers.tiny import ROOT, make_settings
 from tests.helpers.wire import TOKEN, auth, mp
@@ -60,13 +61,13 @@ def test_every_route_but_the_public_ones_needs_the_token(locked):
 
 def test_token_is_compared_in_constant_time(locked, monkeypatch):
     calls = []
-    real = deps.hmac.compare_digest
+    real = service_auth.hmac.compare_digest
 
     def recording(a, b):
         calls.append((a, b))
         return real(a, b)
 
-    monkeypatch.setattr(deps.hmac, "compare_digest", recording)
+    monkeypatch.setattr(service_auth.hmac, "compare_digest", recording)
     assert locked.post("/v1/models/wote/predict", content=mp(), headers=auth("x" * len(TOKEN))).status_code == 401
     assert locked.post("/v1/models/wote/predict", content=mp(), headers=auth()).status_code == 200
     assert calls == [(b"x" * len(TOKEN), TOKEN.encode()), (TOKEN.encode(), TOKEN.encode())]

@@ -25,13 +25,16 @@ from fastapi.testclient import TestClient
 
 from bench import hostile
 from bench import server as bench_server
-from service import codec, kserve
-from service.admission import DecodePool
+from service import codec
 from service.app import create_app
-from service.deps import decode_off_loop, decode_v1
+from service.decode_pool import DecodePool
 from service.errors import ApiError
+from service.protocol.request import Request
+from service.protocol.v1 import from_v1
+from service.protocol.v2 import from_v2
 from service.shm import Lease, Registry
 from service.shm_region import SHM_DIR, Region
+from tests.helpers.parameters import Recorded
 from tests.helpers.shm import REGISTER, unique
 from tests.helpers.tiny import make_inputs, make_settings
 from tests.reliability.test_hostile import peak_rss, reset_peak_rss
@@ -40,6 +43,16 @@ GIB = 1 << 30
 SPARSE = 3 * GIB + (1 << 20)  # the object's size: three 1 GiB ranges and room for a real request's inputs
 UNKNOWN = ("x1", "x2", "x3")
 ALLOCATED = 256 << 10  # what refusing one of these requests may allocate, at most (tracemalloc's peak)
+
+
+def decode_v1(body: bytes, fmt: str, max_bytes: int, lease: Lease) -> Request:
+    """The v1 decoder, parameters recorded rather than checked (these tests are about the regions)."""
+    return from_v1(body, fmt, None, Recorded(), max_bytes, lease)
+
+
+def parse_infer(body: bytes, header_length: str | None, max_bytes: int, lease: Lease) -> Request:
+    """The V2 decoder, parameters recorded rather than checked."""
+    return from_v2(body, header_length, Recorded(), max_bytes, lease)
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +116,7 @@ def test_v2_three_unknown_1gib_inputs_are_a_400_with_nothing_allocated(registry)
     body = v2_body(UNKNOWN)
     assert len(body) < 600  # V2 spells each range out at length
     with Lease(registry) as lease:
-        error, peak = refused(kserve.parse_infer, body, None, 64 << 20, lease)
+        error, peak = refused(parse_infer, body, None, 64 << 20, lease)
         assert lease.read_bytes == 0
     assert error.status == 400 and error.message.startswith("inputs.x1: unknown input"), error.message
     assert peak < ALLOCATED, f"{peak} bytes allocated to refuse it"
@@ -113,7 +126,7 @@ def test_known_names_past_the_read_cap_are_a_413_naming_the_input_and_the_settin
     names = ("bev", "ego", "style")
     for decode, body, field in (
         (decode_v1, v1_body(names), "inputs.bev.shm"),
-        (kserve.parse_infer, v2_body(names), "inputs.bev.parameters.shared_memory_region"),
+        (parse_infer, v2_body(names), "inputs.bev.parameters.shared_memory_region"),
     ):
         with Lease(registry) as lease:
             args = (body, codec.JSON) if decode is decode_v1 else (body, None)
@@ -150,10 +163,8 @@ def test_a_large_read_of_a_small_body_runs_off_the_event_loop_and_a_small_one_in
     async def decode() -> tuple[int, dict]:
         pool = DecodePool(threshold_bytes=1 << 20, concurrency=1)  # the body alone would decode inline
         with Lease(registry) as lease:
-            arrays, _ = await decode_off_loop(
-                pool, len(body), decode_v1, body, codec.JSON, 64 << 20, lease, lease=lease
-            )
-            return threading.get_ident(), {n: a.copy() for n, a in arrays.items()}
+            request = await pool.run(len(body), decode_v1, body, codec.JSON, 64 << 20, lease, lease=lease)
+            return threading.get_ident(), {n: a.copy() for n, a in request.arrays.items()}
 
     loop_thread, arrays = asyncio.run(decode())
     assert [a.size for a in arrays.values()] == [1 << 10, 1 << 20] and not any(a.any() for a in arrays.values())

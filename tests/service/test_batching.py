@@ -14,7 +14,9 @@ from service.batching import Batcher, BatchLimits
 from service.client import AsyncClient
 from service.engine import Engine
 from service.errors import ApiError
-from service.model_api import ModelAPI, Params
+from service.protocol.request import Params, Request
+from service.serving import ServingAPI, serving_api
+from tests.helpers.engine import held_engine
 from tests.helpers.reference import direct
 from tests.helpers.tiny import make_inputs, make_settings
 
@@ -50,22 +52,21 @@ def test_concurrent_distinct_requests_each_get_their_own_answer(server, tiny):
 
 @pytest.fixture(scope="module")
 def api(tiny):
-    api = ModelAPI("wote", make_settings(tiny, max_batch_size=8))
+    api = serving_api("wote", make_settings(tiny, max_batch_size=8))
     api.setup()
     return api
 
 
-def job(api: ModelAPI, tiny, seed: int, anchors: int = 16):
-    return api.decode(
-        make_inputs(tiny.configs["wote"], batch=1, anchors=anchors, seed=seed), Params(outputs=("fused_scores",))
-    )
+def job(api: ServingAPI, tiny, seed: int, anchors: int = 16):
+    arrays = make_inputs(tiny.configs["wote"], batch=1, anchors=anchors, seed=seed)
+    return api.decode(Request(arrays, Params(outputs=("fused_scores",))))
 
 
-def run(coro_fn, api: ModelAPI, limits: BatchLimits):
+def run(coro_fn, api: ServingAPI, limits: BatchLimits):
     """Run `coro_fn(batcher)` with a started batcher, stopping it after."""
 
     async def main():
-        batcher = Batcher(api.executor, limits)
+        batcher = Batcher(api, limits)
         batcher.start()
         try:
             return await coro_fn(batcher)
@@ -119,3 +120,90 @@ def test_failing_batch_fails_only_its_requests(api, tiny):
     want = api.engines["learned"].run(good.feeds, ["fused_scores"])["fused_scores"]
     np.testing.assert_array_equal(ok.arrays["fused_scores"], want)
     assert after.arrays["fused_scores"].shape == (1, 8)
+
+
+PRIORITY = dict(max_batch_size=1, max_queue_delay_s=0.0, timeout_s=5.0, priority_levels=2, default_priority=2)
+
+
+def prioritized(api: ServingAPI, tiny, seed: int, priority: int):
+    j = job(api, tiny, seed)
+    j.priority = priority
+    return j
+
+
+def test_a_priority_1_job_runs_before_default_ones_queued_earlier(api, tiny, monkeypatch):
+    """One job per batch: while the first is held on the engine, two default jobs and then a priority-1 job queue;
+    the priority-1 job is taken next, then the others in their order."""
+    limits = BatchLimits(queue_limit=8, **PRIORITY)
+    done: list[str] = []
+
+    async def scenario(batcher):
+        async def one(name: str, priority: int, seed: int):
+            await batcher.submit(prioritized(api, tiny, seed, priority))
+            done.append(name)
+
+        with held_engine(monkeypatch) as (entered, release):
+            running = asyncio.create_task(one("first", 0, 1))
+            assert await asyncio.to_thread(entered.wait, 30)
+            rest = [asyncio.create_task(one(n, p, s)) for n, p, s in (("b", 0, 2), ("c", 2, 3), ("urgent", 1, 4))]
+            await asyncio.sleep(0.05)  # all three queued behind the held one
+            release.set()
+            await asyncio.gather(running, *rest)
+
+    run(scenario, api, limits)
+    assert done == ["first", "urgent", "b", "c"]  # 0 is the default level (2): b and c keep their order
+
+
+def test_a_full_queue_sheds_its_newest_lowest_job_for_a_higher_one_and_refuses_an_equal_one(api, tiny, monkeypatch):
+    limits = BatchLimits(queue_limit=2, **PRIORITY)
+
+    async def scenario(batcher):
+        with held_engine(monkeypatch) as (entered, release):
+            running = asyncio.create_task(batcher.submit(prioritized(api, tiny, 1, 0)))
+            assert await asyncio.to_thread(entered.wait, 30)
+            old = asyncio.create_task(batcher.submit(prioritized(api, tiny, 2, 2)))
+            await asyncio.sleep(0.02)
+            new = asyncio.create_task(batcher.submit(prioritized(api, tiny, 3, 2)))
+            await asyncio.sleep(0.02)  # the queue is full: old, new
+            urgent = asyncio.create_task(batcher.submit(prioritized(api, tiny, 4, 1)))
+            await asyncio.sleep(0.02)
+            with pytest.raises(ApiError) as equal:  # queue: urgent, old; nothing below level 2 to shed
+                await batcher.submit(prioritized(api, tiny, 5, 2))
+            full = batcher.full()  # not full for admission: a priority-1 request could still shed `old`
+            release.set()
+            results = await asyncio.gather(running, old, new, urgent, return_exceptions=True)
+        return equal.value, full, results
+
+    equal, full, (first, old, new, urgent) = run(scenario, api, limits)
+    assert isinstance(new, ApiError) and new.status == 503 and "higher priority" in new.message
+    assert not isinstance(old, Exception) and not isinstance(urgent, Exception) and not isinstance(first, Exception)
+    assert equal.status == 503 and "queue_limit" in equal.message and not full
+
+
+def test_the_queued_gauge_follows_the_queue_and_ends_at_zero(api, tiny, monkeypatch):
+    seen: list[int] = []
+    limits = BatchLimits(queue_limit=8, **PRIORITY)
+
+    async def scenario():
+        batcher = Batcher(api, limits, gauge=seen.append)
+        batcher.start()
+        try:
+            with held_engine(monkeypatch) as (entered, release):
+                first = asyncio.create_task(batcher.submit(job(api, tiny, 1)))
+                assert await asyncio.to_thread(entered.wait, 30)
+                rest = [asyncio.create_task(batcher.submit(job(api, tiny, s))) for s in (2, 3, 4)]
+                await asyncio.sleep(0.05)
+                release.set()
+                await asyncio.gather(first, *rest)
+        finally:
+            await batcher.stop()
+
+    asyncio.run(scenario())
+    assert max(seen) == 3 and seen[-1] == 0  # three waited behind the first; none is left
+
+
+def test_a_priority_past_the_levels_is_a_400_naming_it(api, tiny):
+    arrays = make_inputs(tiny.configs["wote"], batch=1, seed=1)
+    with pytest.raises(ApiError) as refused:
+        api.decode(Request(arrays, Params(outputs=("fused_scores",)), priority=3))
+    assert refused.value.status == 400 and refused.value.message.startswith("parameters.priority: 3")

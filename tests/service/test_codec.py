@@ -8,8 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from service import codec, kserve
+from service import codec
+from service.dtypes import NUMPY_TO_V2
 from service.errors import ApiError
+from service.protocol.request import Params, Request
+from service.protocol.v2 import from_v2, to_v2
+from tests.helpers.parameters import Recorded
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float16", "uint8", "int64"])
@@ -54,7 +58,7 @@ def v2_body(inputs: list[tuple[str, np.ndarray, bool]], parameters: dict | None 
     """A V2 request built by hand: JSON header, then the binary inputs in order."""
     specs, tails = [], []
     for name, arr, binary in inputs:
-        spec = {"name": name, "shape": list(arr.shape), "datatype": kserve.NUMPY_TO_V2[arr.dtype.name]}
+        spec = {"name": name, "shape": list(arr.shape), "datatype": NUMPY_TO_V2[arr.dtype.name]}
         if binary:
             spec["parameters"] = {"binary_data_size": arr.nbytes}
             tails.append(arr.tobytes())
@@ -70,11 +74,13 @@ def test_v2_request_mixes_binary_and_json_inputs():
     body, length = v2_body(
         [("a", a, True), ("b", b, False)], {"lambda": 0.3, "binary_data_output": True, "priority": 1}
     )
-    req = kserve.parse_infer(body, length, max_bytes=1 << 20)
+    model = Recorded()
+    req = from_v2(body, length, model, max_bytes=1 << 20)
     assert (
         np.array_equal(req.arrays["a"], a) and np.array_equal(req.arrays["b"], b) and req.arrays["b"].dtype == np.uint8
     )
-    assert req.parameters == {"lambda": 0.3} and req.binary_default and req.outputs is None
+    assert model.parameters == {"lambda": 0.3} and model.outputs is None  # Triton's own parameters taken out
+    assert req.binary_default and req.binary == {} and req.priority == 1
 
 
 @pytest.mark.parametrize(
@@ -91,14 +97,14 @@ def test_v2_size_and_header_mismatches_are_4xx(mutate, status, text):
     body, length = v2_body([("a", np.zeros((2, 3), np.float32), True), ("b", np.zeros(2, np.float32), True)])
     body, length = mutate(body, length)
     with pytest.raises(ApiError) as err:
-        kserve.parse_infer(body, length, max_bytes=1 << 20)
+        from_v2(body, length, Recorded(), max_bytes=1 << 20)
     assert err.value.status == status and text in err.value.message
 
 
 def test_v2_response_splits_on_the_header_length():
-    req = kserve.InferRequest(None, {}, {}, {"x": True, "y": False}, False)
+    req = Request({}, Params(), binary={"x": True, "y": False})
     x, y = np.arange(3, dtype=np.float32), np.array([7], dtype=np.int64)
-    body, length = kserve.build_infer_response("wote", req, {"x": x, "y": y}, {"total_ms": 1.0})
+    body, length = to_v2("wote", req, {"x": x, "y": y}, {"total_ms": 1.0})
     header = json.loads(body[:length])
     assert header["outputs"][0]["parameters"]["binary_data_size"] == 12 and header["outputs"][1]["data"] == [7]
     assert np.array_equal(np.frombuffer(body[length:], np.float32), x)

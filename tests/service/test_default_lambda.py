@@ -24,7 +24,7 @@ from model.contract import COST_SOURCES, META_CALIBRATION
 from model.presets import PlanS
 from service.app import create_app
 from service.client import Client, load_request, read_response
-from service.model_api import ModelAPI
+from service.serving import serving_api
 from tests.helpers.reference import torch_reference
 from tests.helpers.tiny import TINY, make_inputs, make_settings
 from tests.helpers.wire import MSG, msgpack_body
@@ -119,7 +119,7 @@ def test_a_graph_without_calibration_metadata_serves_lambda_one_and_the_identity
         del proto.metadata_props[:]
         proto.metadata_props.extend(kept)
         onnx.save(proto, str(path))
-    api = ModelAPI("wote", make_settings(tiny, model_dir=tmp_path, models=["wote"], warmup=False))
+    api = serving_api("wote", make_settings(tiny, model_dir=tmp_path, models=["wote"], warmup=False))
     api.setup()
     assert all(META_CALIBRATION not in e.metadata for e in api.engines.values())  # stripped indeed
     for source in COST_SOURCES:

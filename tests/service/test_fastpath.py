@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service import fastpath
+from service import asgi
 from service.app import create_app
 from service.errors import ApiError
 from tests.helpers.tiny import make_inputs, make_settings
-from tests.helpers.wire import msgpack_body, outputs_of, post
+from tests.helpers.wire import msgpack_body, outputs_of, post, v2, v2_good
 
 LEAN = {
     ("/v1/models/{model}/predict", "post"),
@@ -33,7 +33,7 @@ def feed(*chunks: bytes):
 
 
 def read(chunks: tuple[bytes, ...], declared: str | None, limit: int = 1 << 20):
-    return asyncio.run(fastpath.read_body(feed(*chunks), declared, limit))
+    return asyncio.run(asgi.read_body(feed(*chunks), declared, limit))
 
 
 @pytest.mark.parametrize("declared", ["40", None], ids=["content-length", "chunked"])
@@ -50,7 +50,7 @@ def test_a_body_in_one_message_is_kept_as_it_came():
 
 def test_a_body_over_the_limit_is_refused_413_declared_or_streamed():
     with pytest.raises(ApiError) as declared:
-        asyncio.run(fastpath.read_body(feed(), "2000", 1000))  # refused before any receive()
+        asyncio.run(asgi.read_body(feed(), "2000", 1000))  # refused before any receive()
     with pytest.raises(ApiError) as streamed:
         read((b"x" * 600, b"x" * 600), None, 1000)
     assert declared.value.status == streamed.value.status == 413
@@ -83,8 +83,8 @@ def test_inference_paths_bypass_fastapi_and_the_rest_reaches_it(lean, tiny, monk
     wrong_method = lean.get("/v1/models/wote/predict", headers=AUTH)
     ready = lean.get("/v2/health/ready")
     assert ok.status_code == 200 and "server-timing" in ok.headers
-    assert wrong_method.status_code == 405 and ready.status_code == 200
-    assert reached == ["/v1/models/wote/predict", "/v2/health/ready"]  # the POST never reached FastAPI's router
+    assert wrong_method.status_code == 405 and wrong_method.headers["allow"] == "POST" and ready.status_code == 200
+    assert reached == ["/v2/health/ready"]  # neither the POST nor the GET of predict reached FastAPI's router
 
 
 def test_lean_errors_are_json_with_the_same_status_and_headers(lean, tiny):
@@ -115,17 +115,24 @@ def test_the_openapi_document_still_describes_the_lean_routes(lean):
     assert "requestBody" in paths["/v1/models/{model}/predict"]["post"]
 
 
-def test_the_fastapi_declarations_answer_as_the_lean_path_does_when_reached(tiny):
-    """Without FastPath in front, FastAPI's own routes run the same pipeline: same answers, same errors."""
-    x = make_inputs(tiny.configs["wote"], batch=2, seed=9)
-    answers = []
-    for lean_in_front in (True, False):
-        app = create_app(make_settings(tiny, models=["wote"]))
-        if not lean_in_front:
-            app.user_middleware = [m for m in app.user_middleware if m.cls is not fastpath.FastPath]
-        with TestClient(app) as client:
-            good, unknown = post(client, "wote", x), post(client, "nope", x)
-            answers.append((outputs_of(good), unknown.status_code, unknown.json()))
-    (lean, lean_status, lean_error), (declared, status, error) = answers
-    np.testing.assert_array_equal(lean["fused_scores"], declared["fused_scores"])
-    assert lean_status == status == 404 and lean_error == error
+def test_the_documented_inference_operations_are_not_fastapi_routes(lean):
+    """One path per route: FastAPI's router holds no inference path (the fast path is the only code that answers
+    them), while the document describes all three."""
+    mounted = {getattr(route, "path", "") for route in lean.app.routes}
+    assert not {path for path, _ in LEAN} & mounted
+    assert {path for path, _ in LEAN} <= set(lean.get("/openapi.json").json()["paths"])
+
+
+def test_v2_priority_reaches_the_queue_checked_against_the_levels(lean):
+    """Triton's `priority` over the wire: 1 (the highest of the default 2 levels) answers as a request without it;
+    3 is a 400 naming the parameter; the queue's gauge is exported and back at 0."""
+    answers = {}
+    for priority in (None, 1, 3):
+        top = {"parameters": {"priority": priority}} if priority is not None else {}
+        body, headers = v2(v2_good(), **top)
+        answers[priority] = lean.post("/v2/models/wote/infer", content=body, headers={**headers, **AUTH})
+    assert answers[None].status_code == answers[1].status_code == 200
+    assert answers[None].json()["outputs"] == answers[1].json()["outputs"]
+    assert answers[3].status_code == 400 and answers[3].json()["error"].startswith("parameters.priority: 3")
+    metrics = lean.get("/metrics").text
+    assert 'plans_queued_requests{model="wote"} 0.0' in metrics

@@ -258,15 +258,15 @@ def test_infer_naming_regions_needs_no_shm_token_as_over_http(pair, call):
 
 def test_the_shm_token_is_compared_in_constant_time(pair, monkeypatch):
     """hmac.compare_digest on the bytes given and expected, right or wrong (the server runs in this process)."""
-    from service.grpc import server
+    from service import auth
 
-    calls, real = [], server.hmac.compare_digest
+    calls, real = [], auth.hmac.compare_digest
 
     def recording(a, b):
         calls.append((a, b))
         return real(a, b)
 
-    monkeypatch.setattr(server.hmac, "compare_digest", recording)
+    monkeypatch.setattr(auth.hmac, "compare_digest", recording)
     client = tg.InferenceServerClient(pair[1])
     wrong = "x" * len(SHM_TOKEN)
     assert grpc_failure(lambda: client.get_system_shared_memory_status(headers={"plans-shm-token": wrong}))[0] == (

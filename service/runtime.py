@@ -18,6 +18,7 @@ from service.protocol.request import Request
 from service.serving import Arrays, ServingAPI, serving_api
 from service.settings import Settings
 from service.shm import Hold, Lease, Registry
+from service.statistics import Statistics
 
 log = logging.getLogger("plans.runtime")
 
@@ -36,6 +37,8 @@ class Outcome:
 
     queue_s: float | None = None
     compute_s: float | None = None
+    input_s: float = 0.0  # ServingAPI.decode and encode: Triton's compute input and output (service.statistics)
+    output_s: float = 0.0
     started: float = field(default_factory=time.perf_counter)
     protocol: str = "http"  # for the access line (service.logs.access), with the request's V2 id when it has one
     request_id: str | None = None
@@ -63,6 +66,7 @@ class Runtime:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.metrics = Metrics(settings.models, settings.stats_window_s, settings.run_dir)
+        self.statistics = Statistics(self.metrics)  # Triton's statistics extension, read from the metrics
         self.models: dict[str, Served] = {}
         self.ready = False
         self.shm = Registry.from_settings(settings) if settings.shared_memory else None  # regions, by name
@@ -74,7 +78,8 @@ class Runtime:
         for name in self.settings.models:
             api = serving_api(name, self.settings)
             await asyncio.to_thread(api.setup)
-            batcher = Batcher(api, limits, self.metrics.batch_observer(name), self.metrics.queued.labels(name).set)
+            observe = self.statistics.observer(name, self.metrics.batch_observer(name))
+            batcher = Batcher(api, limits, observe, self.metrics.queued.labels(name).set)
             batcher.start()
             self.models[name] = Served(api, batcher)
         self.ready = True
@@ -124,11 +129,16 @@ class Runtime:
         still reads the job."""
         if request.id is not None:
             outcome.request_id = str(request.id)
+        started = time.perf_counter()
         job = served.api.decode(request)
+        outcome.input_s = time.perf_counter() - started
         job.hold = hold
         answer = await served.batcher.submit(job)
         outcome.queue_s, outcome.compute_s = answer.queue_s, answer.compute_s
-        return served.api.encode(answer.arrays, request.params), answer.samples
+        started = time.perf_counter()
+        arrays = served.api.encode(answer.arrays, request.params)
+        outcome.output_s = time.perf_counter() - started
+        return arrays, answer.samples
 
     @contextmanager
     def serving(self, model: str) -> Iterator[tuple[Outcome, Hold]]:
@@ -153,16 +163,19 @@ class Runtime:
             yield outcome
         except ApiError as exc:
             self.metrics.request_done(label, exc.status, outcome.total_s)
+            self.statistics.failed(label, outcome.total_s)
             if outcome.request_id is None and exc.request_id is not None:
                 outcome.request_id = str(exc.request_id)
             access(label, exc.status, outcome)
             raise
         except Disconnected as exc:
             self.metrics.request_done(label, CLIENT_GONE, outcome.total_s)
+            self.statistics.failed(label, outcome.total_s)
             access(label, CLIENT_GONE, outcome, str(exc))
             raise
         else:
             self.metrics.request_done(label, 200, outcome.total_s, outcome.queue_s, outcome.compute_s)
+            self.statistics.succeeded(label, outcome.input_s, outcome.output_s)
             access(label, 200, outcome)
         finally:
             gauge.dec()

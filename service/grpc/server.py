@@ -24,6 +24,7 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 import grpc
+from google.protobuf import json_format
 
 from service import metadata
 from service.admission import Budget
@@ -127,6 +128,24 @@ class Servicer:
         del fields["parameters"]
         return message("ModelMetadataResponse")(**fields)
 
+    @guarded(authorized=True)
+    async def ModelConfig(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        """Triton's model configuration: the HTTP route's JSON as model_config.proto's message (same numbers)."""
+        api = self.runtime.served(request.name).api
+        metadata.check_version(request.name, request.version)
+        reply = message("ModelConfigResponse")()
+        json_format.ParseDict(metadata.config(request.name, api), reply.config)
+        return reply
+
+    @guarded(authorized=True)
+    async def ModelStatistics(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        """Triton's statistics of one model, or of every model when the name is empty, merged across workers."""
+        names = [request.name] if request.name else list(self.runtime.models)
+        for name in names:
+            self.runtime.served(name)
+            metadata.check_version(name, request.version)
+        return json_format.ParseDict(self.runtime.statistics.models(names), message("ModelStatisticsResponse")())
+
     # -- inference -----------------------------------------------------------------------------------
     @guarded(authorized=True)
     async def ModelInfer(self, messages: object, context: grpc.aio.ServicerContext) -> bytes:
@@ -207,6 +226,8 @@ METHODS = (
     "ServerMetadata",
     "ModelMetadata",
     "ModelInfer",
+    "ModelConfig",
+    "ModelStatistics",
     "SystemSharedMemoryStatus",
     "SystemSharedMemoryRegister",
     "SystemSharedMemoryUnregister",
@@ -214,7 +235,8 @@ METHODS = (
 
 
 def handlers(servicer: Servicer) -> grpc.GenericRpcHandler:
-    """The service's method handlers; an RPC not listed (ModelConfig, ...) answers UNIMPLEMENTED."""
+    """The service's method handlers; an RPC not listed (ModelStreamInfer, the repository RPCs, ...) answers
+    UNIMPLEMENTED."""
     table = {}
     for name in METHODS:
         request, response = rpc_types(name)

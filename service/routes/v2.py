@@ -38,11 +38,36 @@ async def ready(runtime: RuntimeDep) -> Response:
     return Response(status_code=200)
 
 
+@infer_router.get("/v2/models/stats", responses=errors(401, 503))
+async def all_statistics(runtime: RuntimeDep) -> dict[str, object]:
+    """Triton's statistics of every model (declared before `/v2/models/{model}`, which would take "stats")."""
+    for name in runtime.settings.models:
+        runtime.served(name)  # 503 while one still loads
+    return runtime.statistics.models(list(runtime.settings.models))
+
+
+@infer_router.get("/v2/models/{model}/stats", responses=errors(401, 404, 503))
+async def model_statistics(model: str, runtime: RuntimeDep) -> dict[str, object]:
+    """Triton's statistics of one model, every worker's together: success and fail counts, nanoseconds in the
+    queue, compute input, infer and output, engine calls per batch size, the last inference (ms since the epoch).
+    They are the counters `/metrics` exposes (success is `plans_request_total{status="200"}`)."""
+    runtime.served(model)
+    return runtime.statistics.models([model])
+
+
 @infer_router.get("/v2/models/{model}", responses=errors(401, 404, 503))
 async def model_metadata(model: str, runtime: RuntimeDep) -> dict[str, object]:
     """Every input any cost source takes (lambda is a parameter) and every output; `parameters` names the cost
     sources, the preset's config and (a preset that fuses rewards) each source's `cost_calibration`."""
     return metadata.model(model, runtime.served(model).api)
+
+
+@infer_router.get("/v2/models/{model}/config", responses=errors(401, 404, 503))
+async def model_config(model: str, runtime: RuntimeDep) -> dict[str, object]:
+    """Triton's model configuration (its JSON form of model_config.proto), what perf_analyzer and model-analyzer
+    read: inputs and outputs without the batch axis, max_batch_size, dynamic batching, instances per worker, and
+    `parameters` with the cost sources and their `cost_calibration`."""
+    return metadata.config(model, runtime.served(model).api)
 
 
 @router.get("/v2/models/{model}/ready", responses=errors(404, 503))

@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 import tritonclient.grpc as tg
+import tritonclient.grpc.model_config_pb2 as triton_config_pb2
 import tritonclient.grpc.service_pb2 as triton_pb2
 import tritonclient.grpc.service_pb2_grpc as triton_grpc
 from fastapi.testclient import TestClient
@@ -66,11 +67,13 @@ def _contained(ours: dict, theirs: dict) -> bool:
 
 
 def test_every_field_has_tritons_name_number_and_type():
-    """Triton's grpc_service.proto (tritonclient's copy) is the reference for every message and RPC we define."""
-    ours, theirs = descriptor_pb2.FileDescriptorProto(), descriptor_pb2.FileDescriptorProto()
+    """Triton's grpc_service.proto and model_config.proto (tritonclient's copies) are the reference for every
+    message and RPC we define."""
+    ours, theirs, config = (descriptor_pb2.FileDescriptorProto() for _ in range(3))
     ours.ParseFromString(descriptor.SERIALIZED)
     triton_pb2.DESCRIPTOR.CopyToProto(theirs)
-    reference = {m.name: _fields(m) for m in theirs.message_type}
+    triton_config_pb2.DESCRIPTOR.CopyToProto(config)
+    reference = {m.name: _fields(m) for m in (*theirs.message_type, *config.message_type)}
     for msg in ours.message_type:
         assert _contained(_fields(msg), reference[msg.name]), msg.name
     rpcs = {m.name: (m.input_type, m.output_type) for m in theirs.service[0].method}

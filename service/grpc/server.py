@@ -31,6 +31,7 @@ from service.admission import Budget
 from service.auth import SHM_TOKEN_HEADER, check_bearer, check_shm_token
 from service.drain import Drain
 from service.errors import ApiError, Disconnected, bad_request, overloaded
+from service.grpc import health
 from service.grpc.admission import Intake
 from service.grpc.messages import SERVICE, message, rpc_types
 from service.grpc.status import code_for
@@ -86,6 +87,7 @@ class Servicer:
         s = runtime.settings
         self.intake = Intake(budget, s.max_body_bytes, s.body_timeout_s)  # HTTP's budget: one admission for both
         self.stopping = False  # set on shutdown: calls cancelled from then on are not the clients' doing
+        self.health: health.Health | None = None  # grpc.health.v1, once the server is built
 
     def check_token(self, context: grpc.aio.ServicerContext) -> None:
         """UNAUTHENTICATED unless the `authorization: Bearer <api_token>` metadata matches (service.auth)."""
@@ -273,6 +275,7 @@ async def start(runtime: Runtime, drain: Drain, budget: Budget | None = None) ->
     budget = budget or Budget(s.max_connections, s.inflight_budget)
     servicer = SERVICERS[server] = Servicer(runtime, drain, budget)
     server.add_generic_rpc_handlers((handlers(servicer),))
+    servicer.health = health.add(server, drain)
     where = address(s.grpc_host, s.grpc_port)
     try:
         bound = server.add_insecure_port(where)
@@ -281,11 +284,15 @@ async def start(runtime: Runtime, drain: Drain, budget: Budget | None = None) ->
     if bound == 0:
         raise RuntimeError(f"gRPC: cannot listen on {where}; set PLANS_GRPC_PORT (0 turns gRPC off)")
     await server.start()
-    log.info("gRPC (Open Inference Protocol) on %s", where)
+    await servicer.health.start(runtime.ready)
+    log.info("gRPC (Open Inference Protocol, grpc.health.v1) on %s", where)
     return server
 
 
 async def stop(server: grpc.aio.Server | None) -> None:
     if server is not None:
-        SERVICERS[server].stopping = True
+        servicer = SERVICERS[server]
+        servicer.stopping = True
+        if servicer.health is not None:
+            await servicer.health.stop()
         await server.stop(STOP_GRACE_S)

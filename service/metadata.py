@@ -33,7 +33,8 @@ REPLACES_STYLE = "history"  # the style graph turns it into style: a request sen
 
 def extensions(runtime: Runtime) -> list[str]:
     """The Open Inference Protocol extensions served."""
-    return ["binary_tensor_data", "parameters"] + (["system_shared_memory"] if runtime.shm is not None else [])
+    served = ["binary_tensor_data", "parameters", "model_configuration", "statistics"]
+    return served + (["system_shared_memory"] if runtime.shm is not None else [])
 
 
 def server(runtime: Runtime) -> dict[str, Any]:

@@ -137,7 +137,11 @@ class Settings(BaseSettings):
         8001, ge=0, le=65535, description="the Open Inference Protocol over gRPC (Triton's port); 0 turns it off"
     )
     grpc_host: str = Field("127.0.0.1", description="the gRPC listen address (plans-serve sets it to its --host)")
-    shm_key_prefix: str = Field("/plans_", description="only shared-memory keys that start so can be registered")
+    shm_key_prefix: str = Field(
+        "/plans_",
+        description="only shared-memory keys that start so can be registered; several prefixes comma-separated "
+        "(perf_analyzer's keys are '/' and a tensor's name: docs/bench.md)",
+    )
     shm_allowed_uids: IntList = Field(
         [], description="users besides the server's own whose objects can be registered as shared-memory regions"
     )
@@ -225,9 +229,10 @@ class Settings(BaseSettings):
     @field_validator("shm_key_prefix")
     @classmethod
     def _prefix(cls, value: str) -> str:
-        if not SHM_PREFIX.fullmatch(value):  # a bare "/" would let every object of the user in
+        if not all(SHM_PREFIX.fullmatch(p) for p in value.split(",")):  # a bare "/" would let every object in
             raise ValueError(
-                f"PLANS_SHM_KEY_PREFIX must be '/' and at least one of letters, digits, '_', '.', '-'; got {value!r}"
+                f"PLANS_SHM_KEY_PREFIX must be '/' and at least one of letters, digits, '_', '.', '-' (several: "
+                f"comma-separated); got {value!r}"
             )
         return value
 

@@ -64,7 +64,7 @@ class Policy:
     def check_key(self, key: object) -> Path:
         """The object's path: 400 for what is not a key, 403 outside the prefix, before any system call."""
         path = key_path(key)
-        if not ("/" + str(key).lstrip("/")).startswith(self.prefix):
+        if not ("/" + str(key).lstrip("/")).startswith(tuple(self.prefix.split(","))):  # one prefix, or several
             raise self.refusal(str(key))
         return path
 

@@ -24,7 +24,9 @@ from service.protocol.request import Parameters, Request, ShmRange
 from service.shm import Lease
 from service.shm_region import count
 
-STANDARD = ("binary_data_output", "priority", "timeout")  # Triton's request parameters that are not the model's
+# Triton's request parameters that are not the model's; tritonclient's C++ gRPC client (perf_analyzer) sends the last
+# on every call, for decoupled models: ours answer once, so it changes nothing
+STANDARD = ("binary_data_output", "priority", "timeout", "triton_enable_empty_final_response")
 SEQUENCE = ("sequence_id", "sequence_start", "sequence_end")  # stateful models only: every request here stands alone
 HEADER_LENGTH = V2_HEADER  # the routes read and write the header under this name
 NO_BYTES = memoryview(b"")
@@ -168,8 +170,9 @@ def standard_parameters(parameters: dict[str, Any]) -> tuple[bool, float | None,
     if sequence:
         raise bad_request(f"parameters.{sequence[0]}: sequences are not supported; every request stands alone")
     binary = parameters.get("binary_data_output", False)
-    if not isinstance(binary, bool):
-        raise bad_request(f"parameters.binary_data_output: expected true or false, got {binary!r}")
+    for flag in ("binary_data_output", "triton_enable_empty_final_response"):
+        if not isinstance(parameters.get(flag, False), bool):
+            raise bad_request(f"parameters.{flag}: expected true or false, got {parameters[flag]!r}")
     priority = count("parameters.priority", parameters.get("priority", 0), 0)
     timeout_us = count("parameters.timeout", parameters.get("timeout", 0), 0)
     return binary, timeout_us / 1e6 if timeout_us else None, priority

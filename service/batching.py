@@ -12,6 +12,7 @@ import asyncio
 import heapq
 import itertools
 import logging
+import math
 import queue
 import threading
 import time
@@ -26,6 +27,7 @@ from service.protocol.request import Params
 from service.serving import Job, ServingAPI
 
 log = logging.getLogger("plans.batching")
+INLINE_MAX_S = 0.005  # a lone job whose key last computed within this runs on the loop thread (docs/bench.md)
 
 
 @dataclass(frozen=True)
@@ -51,8 +53,8 @@ class BatchLimits:
         )
 
     def level(self, priority: int) -> int:
-        """A request's priority (0: the default) -> its queue's index, 0 served first."""
-        return (priority or self.default_priority) - 1
+        """A request's priority (0: the default; past the levels: the lowest) -> its queue's index, 0 served first."""
+        return min(priority or self.default_priority, self.priority_levels) - 1
 
 
 @dataclass(frozen=True)
@@ -127,9 +129,12 @@ class Batcher:
         limits: BatchLimits,
         observe: BatchObserver | None = None,
         gauge: Callable[[int], None] | None = None,
+        alone: Callable[[], bool] | None = None,
     ) -> None:
-        """`observe` sees every batch run; `gauge` gets the number of queued jobs whenever it changes."""
-        self.api, self.limits, self.observe, self.gauge = api, limits, observe, gauge
+        """`observe` sees every batch run; `gauge` gets the number of queued jobs whenever it changes; `alone` says
+        whether the request being served is the only one in the process (then a cheap job runs inline)."""
+        self.api, self.limits, self.observe, self.gauge, self.alone = api, limits, observe, gauge, alone
+        self._cost: dict[tuple, float] = {}  # each key's last compute seconds for one job alone
         self.name = api.name
         self._queue = Waiting(limits.priority_levels)
         self._deadlines: list[tuple[float, int, Pending]] = []  # (loop time, tie-break, pending): a heap
@@ -257,7 +262,24 @@ class Batcher:
                 self._collect = self.loop.call_later(wait, self._collected)
             return
         self._running = self._take()
-        self._inbox.put([p.job for p in self._running])
+        jobs = [p.job for p in self._running]
+        if self._inline(jobs):
+            self._finished(*self._compute(jobs, wide=True))
+        else:
+            self._inbox.put(jobs)
+
+    def _inline(self, jobs: list[Job]) -> bool:
+        """A lone request of a key known to be cheap runs on the loop thread, on the wide sessions: no hop to the
+        inference thread and back, and every core for it. Anything else (a batch, a queue behind it, another
+        request in the process, a key not yet timed or slower than INLINE_MAX_S) goes to the inference thread, so
+        that the loop is never held for long."""
+        return (
+            self.alone is not None
+            and len(jobs) == 1
+            and not self._queue
+            and self._cost.get(jobs[0].key, math.inf) <= INLINE_MAX_S
+            and self.alone()
+        )
 
     def _collected(self) -> None:
         self._collect = None
@@ -294,6 +316,8 @@ class Batcher:
         """Loop thread: answer the batch's futures (those still waiting), then start the next batch."""
         batch, self._running = self._running, None
         assert batch is not None  # a batch ran: this is its answer
+        if len(batch) == 1:
+            self._cost[batch[0].job.key] = compute
         samples = sum(p.job.samples for p in batch)
         for p, outcome in zip(batch, outcomes, strict=True):
             if p.job.hold is not None:
@@ -313,21 +337,26 @@ class Batcher:
     # -- the inference thread -------------------------------------------------------------------------
     def _work(self) -> None:
         while (jobs := self._inbox.get()) is not None:
-            started = time.perf_counter()
-            outcomes = self._run(jobs)
-            compute = time.perf_counter() - started
-            answered = [(j, o) for j, o in zip(jobs, outcomes, strict=True) if not isinstance(o, ApiError)]
-            if self.observe is not None and answered:
-                self.observe(sum(j.samples for j, _ in answered), compute, [o for _, o in answered])
+            done = self._compute(jobs)
             try:
-                self.loop.call_soon_threadsafe(self._finished, outcomes, compute, started)
+                self.loop.call_soon_threadsafe(self._finished, *done)
             except RuntimeError:  # the loop is closed: nobody is left to answer
                 return
 
-    def _run(self, jobs: list[Job]) -> list[Outcome]:
+    def _compute(self, jobs: list[Job], wide: bool = False) -> tuple[list[Outcome], float, float]:
+        """Run the jobs and tell `observe`: (outcomes, compute seconds, start time)."""
+        started = time.perf_counter()
+        outcomes = self._run(jobs, wide)
+        compute = time.perf_counter() - started
+        answered = [(j, o) for j, o in zip(jobs, outcomes, strict=True) if not isinstance(o, ApiError)]
+        if self.observe is not None and answered:
+            self.observe(sum(j.samples for j, _ in answered), compute, [o for _, o in answered])
+        return outcomes, compute, started
+
+    def _run(self, jobs: list[Job], wide: bool = False) -> list[Outcome]:
         """One engine call for the jobs; if it fails, each job alone, so that only a failing job gets the error."""
         try:
-            answers: list[Outcome] = list(self.api.run(jobs))
+            answers: list[Outcome] = list(self.api.run(jobs, wide))
         except Exception as exc:
             if len(jobs) == 1:
                 return [self._failure(exc, jobs[0])]

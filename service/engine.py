@@ -140,21 +140,19 @@ class Engine:
         optimization: str = "all",
         warmup: bool = True,
         provider_options: Mapping[str, dict[str, str]] | None = None,
+        wide_threads: int = 0,
     ) -> None:
         """`provider_options`: ONNX Runtime's options of each provider by name (the service passes none; the GPU
-        benchmark, bench/gpu_engine.py, does)."""
+        benchmark, bench/gpu_engine.py, does). `wide_threads` > `threads` > 0: a second session with that many
+        threads, for `run(..., wide=True)` (a lone request on an idle server: every core for it)."""
         self.path = Path(path)
-        self.threads, self.optimization = threads, optimization
+        self.threads, self.optimization, self.spin = threads, optimization, spin
         self.provider_options = dict(provider_options or {})
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = OPT_LEVELS[optimization]
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        # ORT's intra-op pool spins between ops by default: under load that takes the cores the event loop needs
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-        self.spin = spin
         self.requested = select_providers(providers)
-        self.session = open_session(self.path, opts, self.requested, self.provider_options)
+        self.session = open_session(self.path, self._options(threads), self.requested, self.provider_options)
+        wide = 0 < threads < wide_threads and self.session.get_providers()[0] == CPU
+        self.wide_threads = wide_threads if wide else 0
+        self.wide = open_session(self.path, self._options(wide_threads), self.requested, {}) if wide else None
         self.active_providers = self.session.get_providers()
         self.provider = self.active_providers[0]
         self.fallback = self.provider != self.requested[0]
@@ -173,6 +171,8 @@ class Engine:
         self.outputs = {a.name: _spec(a) for a in self.session.get_outputs()}
         if warmup:
             self.run(self.example_feeds())
+            if self.wide is not None:
+                self.run(self.example_feeds(), wide=True)
 
     def describe(self) -> dict[str, Any]:
         """What this engine is and runs on, honestly: the provider in use, and whether it fell back."""
@@ -186,6 +186,7 @@ class Engine:
             "requested_providers": list(self.requested),
             "fallback": self.fallback,
             "threads": self.threads,
+            "wide_threads": self.wide_threads,
             "spin": self.spin,
             "optimization": self.optimization,
             "provider_options": self.provider_options,
@@ -203,7 +204,20 @@ class Engine:
             for s in self.inputs.values()
         }
 
-    def run(self, feeds: dict[str, np.ndarray], outputs: Sequence[str] | None = None) -> dict[str, np.ndarray]:
-        """Run on numpy inputs named as the contract says; returns the requested outputs (default: all)."""
+    def _options(self, threads: int) -> ort.SessionOptions:
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = OPT_LEVELS[self.optimization]
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        # ORT's intra-op pool spins between ops by default: under load that takes the cores the event loop needs
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin else "0")
+        return opts
+
+    def run(
+        self, feeds: dict[str, np.ndarray], outputs: Sequence[str] | None = None, wide: bool = False
+    ) -> dict[str, np.ndarray]:
+        """Run on numpy inputs named as the contract says; returns the requested outputs (default: all). `wide`:
+        on the session with `wide_threads`, when there is one."""
         names = list(outputs) if outputs is not None else list(self.outputs)
-        return dict(zip(names, self.session.run(names, feeds), strict=True))
+        session = self.wide if wide and self.wide is not None else self.session
+        return dict(zip(names, session.run(names, feeds), strict=True))

@@ -70,7 +70,9 @@ class Runtime:
         self.models: dict[str, Served] = {}
         self.ready = False
         self.shm = Registry.from_settings(settings) if settings.shared_memory else None  # regions, by name
-        self.decoder = DecodePool(settings.decode_offload_bytes, settings.decode_threads)  # large bodies: off the loop
+        self.active = 0  # inference requests in this process now (HTTP and gRPC), counted by `track`
+        alone = self.alone if settings.inline_alone else None
+        self.decoder = DecodePool(settings.decode_offload_bytes, settings.decode_threads, alone)  # large: off the loop
 
     async def start(self) -> None:
         """Load and warm the engines (in a thread: the loop keeps answering health checks), then go ready."""
@@ -79,7 +81,8 @@ class Runtime:
             api = serving_api(name, self.settings)
             await asyncio.to_thread(api.setup)
             observe = self.statistics.observer(name, self.metrics.batch_observer(name))
-            batcher = Batcher(api, limits, observe, self.metrics.queued.labels(name).set)
+            gauge = self.metrics.queued.labels(name).set
+            batcher = Batcher(api, limits, observe, gauge, self.alone if self.settings.inline_alone else None)
             batcher.start()
             self.models[name] = Served(api, batcher)
         self.ready = True
@@ -100,6 +103,10 @@ class Runtime:
             await served.batcher.stop()
         if self.shm is not None:
             self.shm.close()
+
+    def alone(self) -> bool:
+        """Whether one inference request at most is in this process (the one asking)."""
+        return self.active <= 1
 
     def lease(self) -> Lease:
         """What a request holds on the shared-memory regions it names, until its response is built."""
@@ -158,6 +165,7 @@ class Runtime:
         label = model if model in self.metrics.windows else "_unknown"
         gauge = self.metrics.inflight.labels(label)
         gauge.inc()
+        self.active += 1
         outcome = Outcome()
         try:
             yield outcome
@@ -179,3 +187,4 @@ class Runtime:
             access(label, 200, outcome)
         finally:
             gauge.dec()
+            self.active -= 1

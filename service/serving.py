@@ -135,6 +135,7 @@ class ServingAPI:
                 spin=s.spin,
                 optimization=s.optimization,
                 warmup=s.warmup,
+                wide_threads=s.idle_threads,
             )
         self.dim_limits = dim_limits(self.engines, s)
         if self.fuses_rewards:  # published as model metadata; its default_lambda serves a request that names none
@@ -227,9 +228,6 @@ class ServingAPI:
             history = self._checked("history", arrays["history"], self.engines[STYLE_GRAPH].inputs["history"])
         batch = self._batch_size(feeds, history)
         self.complete(feeds, params, batch)
-        if request.priority > self.settings.priority_levels:
-            levels = self.settings.priority_levels
-            raise bad_request(f"parameters.priority: {request.priority}, expected 0 (the default level) to {levels}")
         key = (graph, *sorted((n, a.shape[1:]) for n, a in feeds.items() if n != "style"))  # style may come later
         return Job(graph, feeds, history, batch, params, key, request.timeout_s, request.priority)
 
@@ -303,7 +301,7 @@ class ServingAPI:
         return batch
 
     # -- batch, predict, unbatch (the batcher's inference thread) -------------------------------------
-    def batch(self, jobs: list[Job]) -> Arrays:
+    def batch(self, jobs: list[Job], wide: bool = False) -> Arrays:
         """Complete the style of every job that sent history (one style call for them all), then stack along B."""
         groups: dict[tuple, list[Job]] = {}  # one style call per history length (equal keys may differ in it)
         for job in jobs:
@@ -312,19 +310,19 @@ class ServingAPI:
         for waiting in groups.values():
             parts = [j.history for j in waiting if j.history is not None]
             history = parts[0] if len(parts) == 1 else np.concatenate(parts)
-            style = self.engines[STYLE_GRAPH].run({"history": history}, ["style"])["style"]
+            style = self.engines[STYLE_GRAPH].run({"history": history}, ["style"], wide)["style"]
             for job, lo, hi in _rows(waiting):
                 job.feeds["style"], job.history = style[lo:hi], None
         if len(jobs) == 1:
             return jobs[0].feeds
         return {n: np.concatenate([j.feeds[n] for j in jobs]) for n in jobs[0].feeds}
 
-    def predict(self, graph: str, feeds: Arrays, jobs: list[Job]) -> Arrays:
-        """One engine call with the union of the jobs' outputs (and the metric's cost map)."""
+    def predict(self, graph: str, feeds: Arrays, jobs: list[Job], wide: bool = False) -> Arrays:
+        """One engine call with the union of the jobs' outputs (and the metric's cost map); `wide`: on every core."""
         names = dict.fromkeys(o for j in jobs for o in j.params.outputs)
         if METRIC_OUTPUT in self.engines[graph].outputs:
             names[METRIC_OUTPUT] = None
-        return self.engines[graph].run(feeds, list(names))
+        return self.engines[graph].run(feeds, list(names), wide)
 
     def unbatch(self, outputs: Arrays, jobs: list[Job]) -> list[Arrays]:
         """Split the batch's outputs back, one dict per job, checking that every job gets its own rows."""
@@ -334,9 +332,10 @@ class ServingAPI:
             raise RuntimeError(f"{self.name}: unbatch made {len(answers)} answers for {len(jobs)} jobs")
         return answers
 
-    def run(self, jobs: list[Job]) -> list[Arrays]:
-        """batch -> predict -> unbatch for a list of jobs sharing one key."""
-        return self.unbatch(self.predict(jobs[0].graph, self.batch(jobs), jobs), jobs)
+    def run(self, jobs: list[Job], wide: bool = False) -> list[Arrays]:
+        """batch -> predict -> unbatch for a list of jobs sharing one key (`wide`: on the sessions with every core's
+        threads, for a lone request)."""
+        return self.unbatch(self.predict(jobs[0].graph, self.batch(jobs, wide), jobs, wide), jobs)
 
     # -- encode --------------------------------------------------------------------------------------
     @staticmethod

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 from typing import Annotated
@@ -40,6 +41,17 @@ class Settings(BaseSettings):
         "(faster alone, slower under load on a few cores: docs/bench.md)",
     )
     optimization: str = Field("all", description="ONNX Runtime graph optimization level")
+    inline_alone: bool = Field(
+        True,
+        description="a request alone in its worker decodes (up to 2 MiB) and runs (a key that computes within "
+        "5 ms) on the event loop, on the idle_threads sessions: no thread hops",
+    )
+    idle_threads: int = Field(
+        default_factory=lambda: len(os.sched_getaffinity(0)),
+        ge=0,
+        description="intra-op threads of a second session per graph, which runs a request that is alone in its "
+        "worker (on the event loop, no thread hop); 0: none (default: the cores this process may use)",
+    )
     warmup: bool = Field(True, description="run each graph once before reporting ready")
     max_batch_size: int = Field(
         32, ge=1, le=DIM_RANGES["batch"][1], description="samples per engine call (and per request)"

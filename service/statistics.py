@@ -107,8 +107,10 @@ def model_stats(model: str, samples: dict[str, dict[Labels, float]]) -> dict[str
     def duration(count: float, seconds: float) -> dict[str, int]:
         return {"count": int(count), "ns": round(seconds * NS)}
 
-    def histogram(name: str) -> dict[str, int]:
-        return duration(value(f"{name}_count"), value(f"{name}_sum"))
+    def per_success(seconds: float) -> dict[str, int]:
+        # one count for every duration of a successful request: the series are read one after another while other
+        # workers answer, and perf_analyzer refuses compute counts that differ
+        return duration(success, seconds)
 
     answered = {
         dict(k).get("status"): v
@@ -124,12 +126,12 @@ def model_stats(model: str, samples: dict[str, dict[Labels, float]]) -> dict[str
         "inference_count": int(value("plans_inference_count_total")),
         "execution_count": int(value("plans_inference_exec_count_total")),
         "inference_stats": {
-            "success": histogram("plans_request_duration_seconds"),
+            "success": per_success(value("plans_request_duration_seconds_sum")),
             "fail": duration(sum(answered.values()), value("plans_request_failure_seconds_total")),
-            "queue": histogram("plans_queue_duration_seconds"),
-            "compute_input": duration(success, value("plans_compute_input_seconds_total")),
-            "compute_infer": histogram("plans_compute_duration_seconds"),
-            "compute_output": duration(success, value("plans_compute_output_seconds_total")),
+            "queue": per_success(value("plans_queue_duration_seconds_sum")),
+            "compute_input": per_success(value("plans_compute_input_seconds_total")),
+            "compute_infer": per_success(value("plans_compute_duration_seconds_sum")),
+            "compute_output": per_success(value("plans_compute_output_seconds_total")),
             "cache_hit": zero,
             "cache_miss": zero,
         },

@@ -101,7 +101,9 @@ def _set(param: Any, value: object) -> None:
 def to_grpc(
     model: str, request: Request, arrays: dict[str, np.ndarray], timing: dict[str, float], lease: Lease | None = None
 ) -> bytes:
-    """The serialized ModelInferResponse: raw outputs first (in order), outputs placed in shared memory after them."""
+    """The serialized ModelInferResponse: raw outputs first (in order), outputs placed in shared memory after them,
+    each with an empty raw entry, as Triton answers (tritonclient's C++ client reads raw_output_contents[i] for
+    every output i)."""
     lease = lease if lease is not None else Lease(None)
     reply = ModelInferResponse(model_name=model, model_version="1", id=request.id or "")
     for key, value in timing.items():
@@ -119,4 +121,5 @@ def to_grpc(
         out = reply.outputs.add(**entry)
         for key, value in params.items():
             _set(out.parameters[key], value)
+        raws.append(memoryview(b""))
     return join_response(reply.SerializeToString(), raws)

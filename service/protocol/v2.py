@@ -226,7 +226,8 @@ def to_v2(
         arr = little_endian(array)
         out: dict[str, Any] = {"name": name, "datatype": NUMPY_TO_V2[arr.dtype.name], "shape": list(arr.shape)}
         if name in request.placed:
-            out["parameters"] = place(name, arr, request.placed[name], lease)
+            # no bytes in the body: tritonclient's C++ client reads binary_data_size of every output with parameters
+            out["parameters"] = place(name, arr, request.placed[name], lease) | {"binary_data_size": 0}
         elif request.binary.get(name, request.binary_default):
             out["parameters"] = {"binary_data_size": arr.nbytes}
             tails.append(memoryview(arr.reshape(-1)).cast("B"))  # no copy until the one join below

@@ -17,8 +17,9 @@ async def v1_request(call: Call, formats: bool = True) -> Request:
     body, lease = await call.body(), call.hold.lease
     limit, api = call.runtime.settings.max_body_bytes, call.served.api
     accept = call.headers.get("accept")
+    cheap = media_type == codec.MSGPACK  # tensors as bin: the decode views the body
     return await call.runtime.decoder.run(
-        len(body), from_v1, body, media_type, accept, api, limit, lease, formats, lease=lease
+        len(body), from_v1, body, media_type, accept, api, limit, lease, formats, lease=lease, cheap=cheap
     )
 
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from service import metadata
+from service.asgi import ascii_count
+from service.codec import JSON_SCAN_BYTES
 from service.deps import Authorized, RuntimeDep
 from service.errors import ApiError, overloaded
 from service.fastpath import Call, Reply
@@ -84,7 +86,9 @@ async def handle_infer(call: Call) -> Reply:
     body, lease = await call.body(), call.hold.lease
     limit, api = call.runtime.settings.max_body_bytes, call.served.api
     header_length = call.headers.get(HEADER_LENGTH.lower())
-    request = await call.runtime.decoder.run(len(body), from_v2, body, header_length, api, limit, lease, lease=lease)
+    cheap = header_length is not None and ascii_count(header_length) and int(header_length) < JSON_SCAN_BYTES
+    run = call.runtime.decoder.run
+    request = await run(len(body), from_v2, body, header_length, api, limit, lease, lease=lease, cheap=cheap)
     outputs, _ = await call.runtime.infer(call.served, request, call.outcome, call.hold)
     content, json_bytes = to_v2(call.model, request, outputs, call.outcome.timing(), lease)
     if json_bytes is None:

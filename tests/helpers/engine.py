@@ -8,6 +8,7 @@ from contextlib import contextmanager
 
 import pytest
 
+from service import batching
 from service.engine import Engine
 
 
@@ -16,12 +17,13 @@ def held_engine(monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[threading.Eve
     """Every engine call sets `entered`, then waits for `release` (30 s at most); leaving the block releases all."""
     entered, release, original = threading.Event(), threading.Event(), Engine.run
 
-    def run(self, feeds, outputs=None):
+    def run(self, feeds, outputs=None, wide=False):
         entered.set()
         release.wait(timeout=30)
-        return original(self, feeds, outputs)
+        return original(self, feeds, outputs, wide)
 
     monkeypatch.setattr(Engine, "run", run)
+    monkeypatch.setattr(batching, "INLINE_MAX_S", -1.0)  # a held call is a slow one: never run on the event loop
     try:
         yield entered, release
     finally:

@@ -31,11 +31,11 @@ def poison_engine(engine: Engine, calls: list[int]) -> None:
     """Make `engine.run` fail, with an ORT-like message, on any batch that holds a poisoned row."""
     real = engine.run
 
-    def run(feeds, outputs=None):
+    def run(feeds, outputs=None, wide=False):
         calls.append(len(feeds["ego"]))
         if np.any(feeds["ego"][:, 0] == POISON):
             raise RuntimeError(INTERNALS)
-        return real(feeds, outputs)
+        return real(feeds, outputs, wide)
 
     engine.run = run
 
@@ -75,10 +75,10 @@ def test_stop_answers_the_batch_in_flight_and_503s_the_queued_ones_without_block
     entered, release = threading.Event(), threading.Event()
     real = engine.run
 
-    def slow(feeds, outputs=None):
+    def slow(feeds, outputs=None, wide=False):
         entered.set()
         release.wait(10)
-        return real(feeds, outputs)
+        return real(feeds, outputs, wide)
 
     limits = BatchLimits(max_batch_size=8, max_queue_delay_s=0.0, queue_limit=8, timeout_s=20.0)
     first, later = job(api, tiny, 1), [job(api, tiny, s) for s in (2, 3)]

@@ -94,7 +94,11 @@ def test_ready_only_once_every_graph_is_loaded_and_warm(tiny, monkeypatch):
     monkeypatch.setattr(ServingAPI, "setup", lambda api: (release.wait(30), setup(api)))
     run = Engine.run
     monkeypatch.setattr(
-        Engine, "run", lambda self, feeds, outputs=None: (warmed.append(self.path.stem), run(self, feeds, outputs))[1]
+        Engine,
+        "run",
+        lambda self, feeds, outputs=None, wide=False: (warmed.append(self.path.stem), run(self, feeds, outputs, wide))[
+            1
+        ],
     )
     app = create_app(make_settings(tiny, models=["wote"]))
     sock = free_socket()
@@ -117,7 +121,9 @@ def test_ready_only_once_every_graph_is_loaded_and_warm(tiny, monkeypatch):
         server.should_exit = True
         thread.join(timeout=15)
         sock.close()
-    assert status == 200 and sorted(warm_at_ready) == sorted(WOTE_GRAPHS)  # each graph ran its warm-up before ready
+    assert status == 200 and set(warm_at_ready) == set(
+        WOTE_GRAPHS
+    )  # each graph ran its warm-up (every session) before ready
 
 
 def ready_status(url: str) -> int | None:

@@ -202,8 +202,6 @@ def test_the_queued_gauge_follows_the_queue_and_ends_at_zero(api, tiny, monkeypa
     assert max(seen) == 3 and seen[-1] == 0  # three waited behind the first; none is left
 
 
-def test_a_priority_past_the_levels_is_a_400_naming_it(api, tiny):
-    arrays = make_inputs(tiny.configs["wote"], batch=1, seed=1)
-    with pytest.raises(ApiError) as refused:
-        api.decode(Request(arrays, Params(outputs=("fused_scores",)), priority=3))
-    assert refused.value.status == 400 and refused.value.message.startswith("parameters.priority: 3")
+def test_a_priority_past_the_levels_is_the_lowest_level():
+    limits = BatchLimits(queue_limit=8, **PRIORITY)
+    assert [limits.level(p) for p in (0, 1, 2, 3, 99)] == [1, 0, 1, 1, 1]

@@ -123,16 +123,16 @@ def test_the_documented_inference_operations_are_not_fastapi_routes(lean):
     assert {path for path, _ in LEAN} <= set(lean.get("/openapi.json").json()["paths"])
 
 
-def test_v2_priority_reaches_the_queue_checked_against_the_levels(lean):
-    """Triton's `priority` over the wire: 1 (the highest of the default 2 levels) answers as a request without it;
-    3 is a 400 naming the parameter; the queue's gauge is exported and back at 0."""
+def test_v2_priority_is_read_and_the_queue_gauge_exported(lean):
+    """Triton's `priority` over the wire: 1 (the highest of the default 2 levels) and 3 (past them: the lowest)
+    answer as a request without it; 1.5 is a 400 naming the parameter; the queue's gauge is exported, back at 0."""
     answers = {}
-    for priority in (None, 1, 3):
+    for priority in (None, 1, 3, 1.5):
         top = {"parameters": {"priority": priority}} if priority is not None else {}
         body, headers = v2(v2_good(), **top)
         answers[priority] = lean.post("/v2/models/wote/infer", content=body, headers={**headers, **AUTH})
-    assert answers[None].status_code == answers[1].status_code == 200
-    assert answers[None].json()["outputs"] == answers[1].json()["outputs"]
-    assert answers[3].status_code == 400 and answers[3].json()["error"].startswith("parameters.priority: 3")
+    assert answers[None].status_code == answers[1].status_code == answers[3].status_code == 200
+    assert answers[None].json()["outputs"] == answers[1].json()["outputs"] == answers[3].json()["outputs"]
+    assert answers[1.5].status_code == 400 and answers[1.5].json()["error"].startswith("parameters.priority")
     metrics = lean.get("/metrics").text
     assert 'plans_queued_requests{model="wote"} 0.0' in metrics

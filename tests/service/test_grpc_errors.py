@@ -199,7 +199,7 @@ def test_shared_memory_over_grpc_shares_the_http_registry(both, tiny):
         requested[1].set_shared_memory("out", want["cost_map"].nbytes)
         requested[0].set_shared_memory("out", want["fused_scores"].nbytes, want["cost_map"].nbytes)
         reply = g.infer("wote", placed, outputs=requested, parameters={"cost_source": "residual"}, headers=auth())
-        assert len(reply.get_response().raw_output_contents) == 0
+        assert reply.get_response().raw_output_contents == [b"", b""]  # Triton's empty entries for placed outputs
         cost_map = triton_shm.get_contents_as_numpy(outputs_h, np.float32, want["cost_map"].shape)
         fused = triton_shm.get_contents_as_numpy(
             outputs_h, np.float32, want["fused_scores"].shape, want["cost_map"].nbytes

@@ -89,9 +89,9 @@ def engine_calls(monkeypatch) -> list[int]:
     """The batch size of every engine call from now on (the server runs in this process)."""
     calls, original = [], Engine.run
 
-    def run(self, feeds, outputs=None):
+    def run(self, feeds, outputs=None, wide=False):
         calls.append(len(next(iter(feeds.values()))))
-        return original(self, feeds, outputs)
+        return original(self, feeds, outputs, wide)
 
     monkeypatch.setattr(Engine, "run", run)
     return calls
@@ -120,7 +120,7 @@ def test_an_output_region_that_fits_gets_the_raw_answer(pair, call):
     with regions(client, inp=sum(a.nbytes for a in arrays.values()), out=want.nbytes + 16) as handles:
         put(handles["inp"], arrays)
         reply = client.infer("wote", shm_inputs(arrays, "inp"), outputs=placed("out", want.nbytes, 16))
-        assert reply.get_response().raw_output_contents == []
+        assert reply.get_response().raw_output_contents == [b""]  # Triton's empty entry for a placed output
         got = triton_shm.get_contents_as_numpy(handles["out"], np.float32, want.shape, 16)
         np.testing.assert_array_equal(got, want)
         head = triton_shm.get_contents_as_numpy(handles["out"], np.uint8, (16,))

@@ -73,7 +73,7 @@ def from_grpc(
     model_params = {k: v for k, v in parameters.items() if k not in v2.STANDARD}
     if isinstance(model_params.get("outputs"), str):
         model_params["outputs"] = [o.strip() for o in model_params["outputs"].split(",") if o.strip()]
-    requested = [{"name": o.name, "parameters": _parameters(o.parameters)} for o in request.outputs] or None
+    requested = [(o.name, _parameters(o.parameters)) for o in request.outputs] or None
     binary, placed = v2.requested_outputs(requested, True, lease)
     params = model.parse_parameters(model_params, list(binary) if requested is not None else None)
     return Request(

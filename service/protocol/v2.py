@@ -144,10 +144,11 @@ def from_v2(
     if not isinstance(parameters, dict):
         raise bad_request("parameters: expected an object")
     binary_default, timeout_s, priority = standard_parameters(parameters)
-    binary, placed = requested_outputs(header.get("outputs"), binary_default, lease)
+    outputs = header_outputs(header.get("outputs"))
+    binary, placed = requested_outputs(outputs, binary_default, lease)
     model_params = {k: v for k, v in parameters.items() if k not in STANDARD}
     try:
-        params = model.parse_parameters(model_params, list(binary) if header.get("outputs") is not None else None)
+        params = model.parse_parameters(model_params, list(binary) if outputs is not None else None)
     except ApiError as exc:
         exc.request_id = header.get("id")  # the access line names the request refused
         raise
@@ -178,20 +179,29 @@ def standard_parameters(parameters: dict[str, Any]) -> tuple[bool, float | None,
     return binary, timeout_us / 1e6 if timeout_us else None, priority
 
 
-def requested_outputs(
-    outputs: object, binary_default: bool, lease: Lease
-) -> tuple[dict[str, bool], dict[str, ShmRange]]:
-    """The requested outputs, each with whether it travels as binary, and those to place in shared memory: each
-    region checked (registered, writable, the range inside it) and leased now, before any inference."""
+def header_outputs(outputs: object) -> list[tuple[str, dict[str, Any]]] | None:
+    """The V2 header's `outputs` list -> (name, parameters) of each (None: not given)."""
     if outputs is None:
-        return {}, {}
+        return None
     if not isinstance(outputs, list) or not all(
         isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs
     ):
         raise bad_request("outputs: expected a list of objects with a name")
-    params = {o["name"]: o.get("parameters") or {} for o in outputs}
-    if not all(isinstance(p, dict) for p in params.values()):
+    named = [(o["name"], o.get("parameters") or {}) for o in outputs]
+    if not all(isinstance(p, dict) for _, p in named):
         raise bad_request("outputs: parameters must be objects")
+    return named
+
+
+def requested_outputs(
+    outputs: list[tuple[str, dict[str, Any]]] | None, binary_default: bool, lease: Lease
+) -> tuple[dict[str, bool], dict[str, ShmRange]]:
+    """The requested outputs ((name, parameters) of each, None: not given), each with whether it travels as
+    binary, and those to place in shared memory: each region checked (registered, writable, the range inside it)
+    and leased now, before any inference."""
+    if outputs is None:
+        return {}, {}
+    params = dict(outputs)
     placed = {n: ShmRange.parse(f"outputs.{n}.parameters", p) for n, p in params.items() if in_shm(p)}
     for name, where in placed.items():
         lease.reserve(f"outputs.{name}.parameters.shared_memory_region", where.region, where.offset, where.byte_size)

@@ -1,5 +1,5 @@
-"""`plans-bench latency | load | peers | profile | soak | checks`: measure, print the table, write JSON + markdown + PNG
-to --out; `plans-bench targets`: the headline (each target's measured ratio) from the latest results, as
+"""`plans-bench latency | load | perf | peers | profile | soak | checks`: measure, print the table, write JSON +
+markdown + PNG to --out; `plans-bench targets`: the headline (each target's measured ratio) from the latest results, as
 out/README.md."""
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from bench.cli import Subcommand
 SUBCOMMANDS = (
     Subcommand("latency", "per-call latency of every path, per preset and batch", "bench.latency"),
     Subcommand("load", "throughput and tail latency under load, batching on and off", "bench.load"),
+    Subcommand("perf", "NVIDIA's perf_analyzer on HTTP, gRPC and shared memory, beside wrk's bytes", "bench.perf"),
     Subcommand("peers", "this service against KServe, LitServe and Triton, same graph and load", "bench.peers.compare"),
     Subcommand("profile", "py-spy profile of the server under sequential B=1 requests", "bench.profile"),
     Subcommand("soak", "N clients for minutes: throughput, p99, errors and the server's RSS over time", "bench.soak"),

@@ -225,5 +225,5 @@ def test_shared_memory_misuse_is_invalid_argument_or_not_found(both):
 
 def test_unserved_rpcs_are_unimplemented(both):
     with grpc.insecure_channel(both[1]) as channel, pytest.raises(grpc.RpcError) as info:
-        triton_grpc.GRPCInferenceServiceStub(channel).ModelConfig(triton_pb2.ModelConfigRequest(name="wote"))
+        triton_grpc.GRPCInferenceServiceStub(channel).RepositoryIndex(triton_pb2.RepositoryIndexRequest())
     assert info.value.code() == grpc.StatusCode.UNIMPLEMENTED

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # what make test needs: training and export (torch), the test tools, and Ray for tests/deploy/test_ray.py
 EXTRAS := train,test,ray
 
-.PHONY: run test lint typecheck grpc-stubs test-all clean bench-deps bench-latency bench-load bench-peers fuzz bench-soak bench-checks
+.PHONY: run test lint typecheck grpc-stubs test-all clean bench-deps perf-deps bench-latency bench-load bench-perf bench-peers fuzz bench-soak bench-checks
 
 $(VENV): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -45,11 +45,19 @@ bench-deps: $(VENV)
 	@command -v wrk >/dev/null || { apt-get update -qq && apt-get install -y -qq wrk; }
 	@test -x $(BIN)/py-spy || $(BIN)/pip install --quiet -e '.[$(EXTRAS),bench]'
 
+# perf_analyzer (bench/perf_analyzer.py) in a venv of its own, never .venv: bench/perf-requirements.txt, libb64 from apt
+perf-deps:
+	@dpkg -s libb64-0d >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq libb64-0d; }
+	@test -x .venv-perf/bin/perf_analyzer || { $(PY) -m venv .venv-perf && .venv-perf/bin/pip install --quiet -r bench/perf-requirements.txt; }
+
 bench-latency: $(VENV)
 	$(BIN)/plans-bench latency
 
 bench-load: $(VENV) bench-deps
 	$(BIN)/plans-bench load
+
+bench-perf: $(VENV) bench-deps perf-deps
+	$(BIN)/plans-bench perf
 
 bench-peers: $(VENV) bench-deps
 	$(BIN)/plans-bench peers

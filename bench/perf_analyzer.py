@@ -4,8 +4,8 @@ perf_analyzer (C++, the `tritonclient==2.40.0` wheel's `bin/perf_analyzer`; newe
 the model's configuration and metadata from the server, sends one request per concurrent slot over HTTP or gRPC
 (optionally with its inputs and outputs in system shared memory), and reports client throughput and latency, and the
 server's own queue and compute split from the statistics extension. `make perf-deps` installs it into
-`.venv-perf` (never `.venv`): it needs Debian's `libb64-0d` and `libcudart.so.12`, which the
-`nvidia-cuda-runtime-cu12` wheel carries (its `lib/` goes on LD_LIBRARY_PATH; no GPU is used).
+`.venv-perf` (never `.venv`) from bench/perf-requirements.txt: it needs Debian's `libb64-0d` and `libcudart.so.12`,
+which the `nvidia-cuda-runtime-cu12` wheel carries (its `lib/` goes on LD_LIBRARY_PATH; no GPU is used).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from model.contract import COUPLER_OUTPUTS, INPUT_NAMES, LAMBDA_INPUT, SCORER_OU
 
 ROOT = Path(__file__).resolve().parents[1]
 VENV = ROOT / ".venv-perf"  # `make perf-deps`
-CUDART = "lib/python3.11/site-packages/nvidia/cuda_runtime/lib"  # libcudart.so.12, inside VENV
+CUDART = "lib/python3*/site-packages/nvidia/cuda_runtime/lib"  # libcudart.so.12, inside VENV (a glob)
 # perf_analyzer names its regions after the tensors, its keys "/" + name (+ "_0_0" for an input): the server must
 # let those keys in (PLANS_SHM_KEY_PREFIX takes several prefixes, comma-separated)
 TENSORS = tuple(dict.fromkeys(n for n in INPUT_NAMES + SCORER_OUTPUTS + COUPLER_OUTPUTS if n != LAMBDA_INPUT))
@@ -49,7 +49,7 @@ def binary(venv: Path = VENV) -> tuple[Path, dict[str, str]]:
     exe = venv / "bin" / "perf_analyzer"
     if not exe.is_file():
         raise RuntimeError(f"perf_analyzer is not installed at {exe}: `make perf-deps`")
-    libs = [str(venv / CUDART), os.environ.get("LD_LIBRARY_PATH", "")]
+    libs = [*map(str, venv.glob(CUDART)), os.environ.get("LD_LIBRARY_PATH", "")]
     return exe, {**os.environ, "LD_LIBRARY_PATH": ":".join(p for p in libs if p)}
 
 

@@ -65,11 +65,11 @@ spec:
             limits:
               memory: 8Gi
               nvidia.com/gpu: 1
-          # loading and warming the engines (TensorRT builds its own) may take minutes
+          # loading and warming the engines (TensorRT builds its own) may take minutes; the gRPC port opens only
+          # then, and grpc.health.v1 answers SERVING: the pod starts once both protocols serve
           startupProbe:
-            httpGet:
-              path: /v2/health/ready
-              port: http
+            grpc:
+              port: 8001
             periodSeconds: 5
             failureThreshold: 60
           readinessProbe:

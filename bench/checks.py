@@ -25,6 +25,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+from opentelemetry.sdk.trace.export import SpanExporter, SpanExportResult
 
 from bench import cli, graphs, report, wire
 from bench.soak import Options as SoakOptions
@@ -35,6 +36,7 @@ from service.admission import Admission, Budget
 from service.decode_pool import DecodePool
 from service.shm import Lease, Registry
 from service.shm_region import OPEN_FLAGS, SHM_DIR, Policy
+from service.tracing import Tracing
 
 LATENCY = Path("bench/results/latency.json")
 P50_PATHS = {"msgpack": "service msgpack", "v2": "service v2", "json": "service json", "shm": "service shm"}
@@ -280,6 +282,36 @@ def shm_checks(path: Path, size: int, registry: Registry) -> list[Check]:
 
 
 # -- the run -----------------------------------------------------------------------------------------------------
+class Dropped(SpanExporter):
+    """A span exporter that keeps nothing: the cost measured is the service's, not a collector's."""
+
+    def export(self, spans: object) -> SpanExportResult:
+        return SpanExportResult.SUCCESS
+
+
+def tracing_checks() -> list[Check]:
+    """What tracing adds to one request (its server span and four stages, as service.runtime and the handlers make
+    them): off (the default), and sampling 1% of traces (issue 24: < 2% and < 3% of the B=1 p50)."""
+
+    def one_request(tracing: Tracing) -> Callable[[], None]:
+        def traced() -> None:
+            with tracing.request("wote", "http", {}) as span:
+                with tracing.stage(span, "decode"):
+                    pass
+                now = time.perf_counter()
+                tracing.past(span, "queue", now, now)
+                tracing.past(span, "compute", now, now)
+                with tracing.stage(span, "encode"):
+                    pass
+
+        return traced
+
+    return [
+        Check("tracing off (PLANS_TRACE_SAMPLE=0)", "both", one_request(Tracing(0.0))),
+        Check("tracing at 1% (PLANS_TRACE_SAMPLE=0.01)", "both", one_request(Tracing(0.01, exporter=Dropped()))),
+    ]
+
+
 def p50s(latency: Path, preset: str) -> dict[str, float]:
     """Each path's B=1 median (ms) of the preset in the latency results; empty when there are none."""
     try:
@@ -327,6 +359,7 @@ def run(opts: Options) -> dict:
             *decode_checks(body, v2.data, v2_header, wire.json_body(feeds).data),
             *admission_checks(body, opts.preset),
             *shm_checks(path, shm_size, registry),
+            *tracing_checks(),
         ]
         rows = [row(c, timer, p50) for c in checks]
     finally:

@@ -66,6 +66,7 @@ class Answer:
     queue_s: float
     compute_s: float
     engine_batch: int  # samples in the engine call this job shared (the reply's batch_size is the job's own rows)
+    started: float = 0.0  # time.perf_counter() when its engine call began (queue_s ends there)
 
     @property
     def samples(self) -> int:
@@ -327,7 +328,7 @@ class Batcher:
             if isinstance(outcome, ApiError):
                 p.future.set_exception(outcome)
             else:
-                p.future.set_result(Answer(outcome, p.job.params, started - p.enqueued, compute, samples))
+                p.future.set_result(Answer(outcome, p.job.params, started - p.enqueued, compute, samples, started))
         while self._deadlines and self._deadlines[0][2].future.done():  # keep the heap to what still waits
             heapq.heappop(self._deadlines)
         if self._idle is not None and not self._idle.done():

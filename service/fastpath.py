@@ -74,7 +74,7 @@ async def serve(runtime: Runtime, handler: Handler, model: str, scope: Scope, re
     headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
     try:
         check_bearer(runtime.settings.api_token, headers.get("authorization"))  # before the metrics count it
-        with runtime.serving(model) as (outcome, hold):
+        with runtime.serving(model, "http", headers) as (outcome, hold):
             call = Call(runtime, runtime.served(model), model, headers, hold, outcome, receive)
             reply = await _watched(handler, call)
     except Disconnected:  # counted and logged by track; nobody is left to read an answer

@@ -5,9 +5,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 from service.batching import Batcher, BatchLimits
 from service.decode_pool import DecodePool
@@ -19,6 +20,7 @@ from service.serving import Arrays, ServingAPI, serving_api
 from service.settings import Settings
 from service.shm import Hold, Lease, Registry
 from service.statistics import Statistics
+from service.tracing import Tracing
 
 log = logging.getLogger("plans.runtime")
 
@@ -42,6 +44,7 @@ class Outcome:
     started: float = field(default_factory=time.perf_counter)
     protocol: str = "http"  # for the access line (service.logs.access), with the request's V2 id when it has one
     request_id: str | None = None
+    span: Any = None  # the request's server span (service.tracing), None when tracing is off
 
     @property
     def total_s(self) -> float:
@@ -71,6 +74,7 @@ class Runtime:
         self.ready = False
         self.shm = Registry.from_settings(settings) if settings.shared_memory else None  # regions, by name
         self.active = 0  # inference requests in this process now (HTTP and gRPC), counted by `track`
+        self.tracing = Tracing(settings.trace_sample)
         alone = self.alone if settings.inline_alone else None
         self.decoder = DecodePool(settings.decode_offload_bytes, settings.decode_threads, alone)  # large: off the loop
 
@@ -103,6 +107,7 @@ class Runtime:
             await served.batcher.stop()
         if self.shm is not None:
             self.shm.close()
+        self.tracing.shutdown()  # the spans still batched leave now
 
     def alone(self) -> bool:
         """Whether one inference request at most is in this process (the one asking)."""
@@ -142,16 +147,22 @@ class Runtime:
         job.hold = hold
         answer = await served.batcher.submit(job)
         outcome.queue_s, outcome.compute_s = answer.queue_s, answer.compute_s
+        self.tracing.past(outcome.span, "queue", answer.started - answer.queue_s, answer.started)
+        self.tracing.past(outcome.span, "compute", answer.started, answer.started + answer.compute_s)
         started = time.perf_counter()
         arrays = served.api.encode(answer.arrays, request.params)
         outcome.output_s = time.perf_counter() - started
         return arrays, answer.samples
 
     @contextmanager
-    def serving(self, model: str) -> Iterator[tuple[Outcome, Hold]]:
-        """One inference request, HTTP or gRPC: counted by `track`, holding its shared-memory lease (`Hold`) until
-        neither the request nor a batch still running its job needs it (past a 504 or a client gone away)."""
-        with self.track(model) as outcome:
+    def serving(
+        self, model: str, protocol: str = "http", carrier: Mapping[str, str] | None = None
+    ) -> Iterator[tuple[Outcome, Hold]]:
+        """One inference request, HTTP or gRPC: traced (a server span, child of `carrier`'s traceparent, when
+        tracing is on), counted by `track`, holding its shared-memory lease (`Hold`) until neither the request nor a
+        batch still running its job needs it (past a 504 or a client gone away)."""
+        with self.tracing.request(model, protocol, carrier or {}) as span, self.track(model) as outcome:
+            outcome.span, outcome.protocol = span, protocol
             hold = Hold(self.lease())
             try:
                 yield outcome, hold

@@ -41,6 +41,12 @@ class Settings(BaseSettings):
         "(faster alone, slower under load on a few cores: docs/bench.md)",
     )
     optimization: str = Field("all", description="ONNX Runtime graph optimization level")
+    trace_sample: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="share of traces sampled (OpenTelemetry, OTLP/HTTP to OTEL_EXPORTER_OTLP_ENDPOINT); 0: off",
+    )
     inline_alone: bool = Field(
         True,
         description="a request alone in its worker decodes (up to 2 MiB) and runs (a key that computes within "

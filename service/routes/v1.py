@@ -18,13 +18,16 @@ async def v1_request(call: Call, formats: bool = True) -> Request:
     limit, api = call.runtime.settings.max_body_bytes, call.served.api
     accept = call.headers.get("accept")
     cheap = media_type == codec.MSGPACK  # tensors as bin: the decode views the body
-    return await call.runtime.decoder.run(
-        len(body), from_v1, body, media_type, accept, api, limit, lease, formats, lease=lease, cheap=cheap
-    )
+    with call.runtime.tracing.stage(call.outcome.span, "decode"):
+        return await call.runtime.decoder.run(
+            len(body), from_v1, body, media_type, accept, api, limit, lease, formats, lease=lease, cheap=cheap
+        )
 
 
 async def handle(call: Call) -> Reply:
     """v1 predict: the reply's batch_size is the request's own rows, not the engine call's."""
     request = await v1_request(call)
     outputs, samples = await call.runtime.infer(call.served, request, call.outcome, call.hold)
-    return Reply(to_v1(call.model, request, outputs, samples, call.outcome.timing()), request.media_type, {})
+    with call.runtime.tracing.stage(call.outcome.span, "encode"):
+        content = to_v1(call.model, request, outputs, samples, call.outcome.timing())
+    return Reply(content, request.media_type, {})

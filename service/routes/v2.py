@@ -88,9 +88,11 @@ async def handle_infer(call: Call) -> Reply:
     header_length = call.headers.get(HEADER_LENGTH.lower())
     cheap = header_length is not None and ascii_count(header_length) and int(header_length) < JSON_SCAN_BYTES
     run = call.runtime.decoder.run
-    request = await run(len(body), from_v2, body, header_length, api, limit, lease, lease=lease, cheap=cheap)
+    with call.runtime.tracing.stage(call.outcome.span, "decode"):
+        request = await run(len(body), from_v2, body, header_length, api, limit, lease, lease=lease, cheap=cheap)
     outputs, _ = await call.runtime.infer(call.served, request, call.outcome, call.hold)
-    content, json_bytes = to_v2(call.model, request, outputs, call.outcome.timing(), lease)
+    with call.runtime.tracing.stage(call.outcome.span, "encode"):
+        content, json_bytes = to_v2(call.model, request, outputs, call.outcome.timing(), lease)
     if json_bytes is None:
         return Reply(content, "application/json", {})
     return Reply(content, "application/octet-stream", {HEADER_LENGTH: str(json_bytes)})

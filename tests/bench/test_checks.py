@@ -10,7 +10,7 @@ import pytest
 from bench import checks
 from service.shm_region import SHM_DIR
 
-ROWS = 12  # 4 decoder checks, 4 admission checks, 4 shared-memory checks
+ROWS = 14  # 4 decoder checks, 4 admission checks, 4 shared-memory checks, tracing off and at 1%
 
 
 def test_checks_smoke_times_every_check(tmp_path):

@@ -16,6 +16,11 @@ SUBCOMMANDS = (
     Subcommand("peers", "this service against KServe, LitServe and Triton, same graph and load", "bench.peers.compare"),
     Subcommand("profile", "py-spy profile of the server under sequential B=1 requests", "bench.profile"),
     Subcommand("soak", "N clients for minutes: throughput, p99, errors and the server's RSS over time", "bench.soak"),
+    Subcommand(
+        "breakdown",
+        "one B=1 request's time stage by stage, from the server's spans and client stamps",
+        "bench.breakdown",
+    ),
     Subcommand("checks", "what each defence of issue 14 costs a valid request, timed in process", "bench.checks"),
     Subcommand("targets", "the headline: each target's measured ratio, from the latest results", "bench.targets"),
 )

@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     cli.add_results(p, "breakdown")
     cli.add_shared(p, "preset")
     p.add_argument("--requests", type=int, default=300, help="sequential B=1 requests timed")
-    p.add_argument("--threads", type=int, default=1, help="ORT intra-op threads per session (PLANS_THREADS)")
+    cli.add_shared(p, "threads", threads=1)  # one ORT thread per session, as each of make run's two workers has
 
 
 def main(args: argparse.Namespace, command: tuple[str, ...]) -> None:

@@ -162,9 +162,11 @@ class Servicer:
             return message
 
         async with self.intake.message(read) as body:
-            request, raws = await self.runtime.decoder.run(len(body), split_request, body)
-            with self.runtime.serving(request.model_name) as (outcome, hold):
-                outcome.protocol, outcome.request_id = "grpc", request.id or None  # for the access line
+            # the scan is bounded (wire.MAX_FIELDS) and keeps the tensors as views: cheap, inline for a lone call
+            request, raws = await self.runtime.decoder.run(len(body), split_request, body, cheap=True)
+            carrier = dict(context.invocation_metadata() or ())  # a W3C traceparent, when the caller traces
+            with self.runtime.serving(request.model_name, "grpc", carrier) as (outcome, hold):
+                outcome.request_id = request.id or None  # for the access line
                 try:
                     return await self._infer(len(body), request, raws, outcome, hold)
                 except asyncio.CancelledError:
@@ -179,9 +181,13 @@ class Servicer:
             n = runtime.settings.queue_limit
             raise overloaded(f"model: the {model} queue is full (queue_limit={n}, PLANS_QUEUE_LIMIT); retry shortly")
         limit, lease = runtime.settings.max_body_bytes, hold.lease
-        decoded = await runtime.decoder.run(nbytes, from_grpc, request, raws, served.api, limit, lease, lease=lease)
+        with runtime.tracing.stage(outcome.span, "decode"):
+            cheap = len(raws) == len(request.inputs)  # every tensor raw bytes: views, no numbers to build
+            run = runtime.decoder.run
+            decoded = await run(nbytes, from_grpc, request, raws, served.api, limit, lease, lease=lease, cheap=cheap)
         outputs, _ = await runtime.infer(served, decoded, outcome, hold)
-        return to_grpc(model, decoded, outputs, outcome.timing(), lease)
+        with runtime.tracing.stage(outcome.span, "encode"):
+            return to_grpc(model, decoded, outputs, outcome.timing(), lease)
 
     # -- system shared memory ------------------------------------------------------------------------
     def registry(self) -> Registry:

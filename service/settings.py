@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 from typing import Annotated
@@ -53,10 +52,10 @@ class Settings(BaseSettings):
         "5 ms) on the event loop, on the idle_threads sessions: no thread hops",
     )
     idle_threads: int = Field(
-        default_factory=lambda: len(os.sched_getaffinity(0)),
+        0,
         ge=0,
         description="intra-op threads of a second session per graph, which runs a request that is alone in its "
-        "worker (on the event loop, no thread hop); 0: none (default: the cores this process may use)",
+        "worker; 0: none (on 2 cores without spinning a second thread gained nothing: docs/bench.md)",
     )
     warmup: bool = Field(True, description="run each graph once before reporting ready")
     max_batch_size: int = Field(

@@ -46,6 +46,7 @@ DEFAULT_OUTPUT_DTYPE = "float32"
 PARAMETERS = ("lambda", "cost_source", "outputs", "output_dtype")  # request parameter names
 DEFAULT_LAMBDA = 1.0
 V2_HEADER = "Inference-Header-Content-Length"  # KServe V2 binary extension: JSON header length
+MODEL_VERSION = "1"  # every model is served at this one version (V2 and gRPC metadata, statistics)
 
 # -- dynamic dimensions ----------------------------------------------------------------------------------
 BATCH_DIM = "batch"  # axis 0 of every input

@@ -12,7 +12,7 @@ import json
 from importlib.metadata import version
 from typing import TYPE_CHECKING, Any
 
-from model.contract import DEFAULT_COST_SOURCE, OPTIONAL_INPUTS
+from model.contract import DEFAULT_COST_SOURCE, MODEL_VERSION, OPTIONAL_INPUTS
 from service.dtypes import NUMPY_TO_CONFIG
 from service.engine import TensorSpec
 from service.errors import ApiError
@@ -27,7 +27,6 @@ if TYPE_CHECKING:  # service.statistics reads this module, and the runtime reads
 VERSION = version("plans")  # read once: no request touches the package metadata on disk
 PLATFORM = "onnxruntime_onnx"
 BACKEND = "onnxruntime"
-MODEL_VERSION = "1"  # each model is served at one version
 REPLACES_STYLE = "history"  # the style graph turns it into style: a request sends one or the other
 
 

@@ -23,8 +23,8 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, multiprocess
 
+from model.contract import MODEL_VERSION
 from service.batching import BatchObserver
-from service.metadata import MODEL_VERSION
 from service.metrics import MULTIPROC_DIR, Metrics
 
 NS = 1e9

@@ -21,6 +21,7 @@ SUBCOMMANDS = (
         "one B=1 request's time stage by stage, from the server's spans and client stamps",
         "bench.breakdown",
     ),
+    Subcommand("priority", "a priority-1 probe's p99 while priority-2 traffic saturates", "bench.priority"),
     Subcommand("checks", "what each defence of issue 14 costs a valid request, timed in process", "bench.checks"),
     Subcommand("targets", "the headline: each target's measured ratio, from the latest results", "bench.targets"),
 )

@@ -287,17 +287,22 @@ class Batcher:
         self._dispatch()
 
     def _take(self) -> list[Pending]:
-        """The head (it always goes, so the queue can never stall on it) and the equal-key jobs that fit beside it."""
+        """The head (it always goes, so the queue can never stall on it) and the equal-key jobs of its priority level
+        that fit beside it (with one level, every equal-key job)."""
         if self._collect is not None:
             self._collect.cancel()
             self._collect = None
         head = self._queue.head()
         self._queue.remove(head)
         taken, samples, rest = [head], head.job.samples, Waiting(len(self._queue.levels))
-        for p in self._queue:  # highest level first: a batch fills with the most urgent jobs of the head's key
+        for p in self._queue:  # a batch holds the head's level only: a priority-1 job never waits on a larger batch
             if p.future.done():  # cancelled a moment ago: its request is leaving
                 p.queued = False
-            elif p.job.key == head.job.key and samples + p.job.samples <= self.limits.max_batch_size:
+            elif (
+                p.level == head.level
+                and p.job.key == head.job.key
+                and samples + p.job.samples <= self.limits.max_batch_size
+            ):
                 taken.append(p)
                 samples += p.job.samples
             else:

@@ -205,3 +205,24 @@ def test_the_queued_gauge_follows_the_queue_and_ends_at_zero(api, tiny, monkeypa
 def test_a_priority_past_the_levels_is_the_lowest_level():
     limits = BatchLimits(queue_limit=8, **PRIORITY)
     assert [limits.level(p) for p in (0, 1, 2, 3, 99)] == [1, 0, 1, 1, 1]
+
+
+def test_a_batch_holds_one_level_so_a_priority_1_job_runs_alone_before_the_default_ones(api, tiny, monkeypatch):
+    """Batches of up to 8: behind a held job, three default jobs and one priority-1 job queue; the priority-1 job runs
+    in a batch of its own (not filled with the default ones), then the three together."""
+    limits = BatchLimits(
+        max_batch_size=8, max_queue_delay_s=0.0, queue_limit=8, timeout_s=5.0, priority_levels=2, default_priority=2
+    )
+
+    async def scenario(batcher):
+        with held_engine(monkeypatch) as (entered, release):
+            first = asyncio.create_task(batcher.submit(prioritized(api, tiny, 1, 0)))
+            assert await asyncio.to_thread(entered.wait, 30)
+            rest = [asyncio.create_task(batcher.submit(prioritized(api, tiny, s, 0))) for s in (2, 3, 4)]
+            urgent = asyncio.create_task(batcher.submit(prioritized(api, tiny, 5, 1)))
+            await asyncio.sleep(0.05)
+            release.set()
+            answers = await asyncio.gather(first, urgent, *rest)
+        return [a.engine_batch for a in answers]
+
+    assert run(scenario, api, limits) == [1, 1, 3, 3, 3]

@@ -110,7 +110,7 @@ def run(opts: Options) -> dict:
     root = graphs.prepare(opts.preset, opts.tiny).root
     feeds, outputs = request_feeds(root, SoakOptions(preset=opts.preset))
     first, second = body(feeds, outputs, 1), body(feeds, outputs, 2)
-    with server.service(root, [opts.preset], opts.out / "priority-server.log") as srv:
+    with server.service(root, [opts.preset], opts.out / "logs" / f"{opts.name}.log") as srv:
         alone = summary(probe(srv.url, opts.preset, first, opts.probe_hz, opts.seconds))
         high, load_high = loaded(srv.url, opts.preset, opts, second, first)
         low, load_low = loaded(srv.url, opts.preset, opts, second, second)

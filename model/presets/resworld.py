@@ -29,7 +29,7 @@ class ResWorldPreset(Preset):
     name = "resworld"
     graph_types = {"style": StyleGraph, "coupler": RegressionCoupler}
     plan_keys = ("queries",)
-    train_defaults = TrainDefaults(steps=1000, batch_size=4, lr=1e-3, train_grid=(50, 50))
+    train_defaults = TrainDefaults(steps=3000, batch_size=4, lr=1e-3, train_grid=(50, 50))  # the plan loss flat
     cfg: ResWorldConfig
 
     @property

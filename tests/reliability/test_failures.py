@@ -41,13 +41,15 @@ def poison_engine(engine: Engine, calls: list[int]) -> None:
 
 
 def test_a_poisoned_request_gets_500_and_its_batch_mates_200_over_http(tiny):
-    settings = make_settings(tiny, models=["wote"], max_queue_delay_ms=500.0, max_batch_size=16)
+    # a batch of 3 goes as soon as the third request queues: the window (the longest allowed) only waits for it, so
+    # the three share one engine call unless a busy machine takes more than a second to send them
+    settings = make_settings(tiny, models=["wote"], max_queue_delay_ms=1000.0, max_batch_size=3)
     requests = [make_inputs(tiny.configs["wote"], batch=1, seed=500 + i) for i in range(3)]
     requests[1]["ego"][0, 0] = POISON
     calls: list[int] = []
     with TestClient(create_app(settings)) as client:
         poison_engine(client.app.state.runtime.models["wote"].api.engines["learned"], calls)
-        with ThreadPoolExecutor(3) as pool:  # three requests inside one 500 ms window: one batch
+        with ThreadPoolExecutor(3) as pool:  # three requests: one batch of three
             answers = list(pool.map(lambda x: post(client, "wote", x), requests))
     assert calls == [3, 1, 1, 1]  # the shared call failed; each member then ran alone
     bad = answers[1]

@@ -112,9 +112,9 @@ class Waiting:
                 return queue_[-1]
         return None
 
-    def only_highest(self) -> bool:
-        """Whether every queued job is of the highest level (none could be shed for any request)."""
-        return not any(self.levels[1:])
+    def none_below(self, level: int) -> bool:
+        """Whether no queued job is of a lower level than `level` (a `level` request could shed none)."""
+        return not any(self.levels[level + 1 :])
 
 
 Outcome = dict[str, np.ndarray] | ApiError  # what the inference thread hands back per job
@@ -182,9 +182,12 @@ class Batcher:
         self._inbox.put(None)  # the thread ends after it; nobody waits for it on the loop
 
     def full(self) -> bool:
-        """Whether the queue is full of jobs none of which any request could displace (checked before a body is
-        read: a full queue of lower levels still takes a request of a higher one)."""
-        return len(self._queue) >= self.limits.queue_limit and self._queue.only_highest()
+        """Whether the queue is full of jobs that a request of the default level could not displace. Admission asks
+        before the body is read (so before the request's own priority is known): a full queue of default jobs is
+        refused early, as with one level; one holding jobs below the default level still reads the request, which
+        may then take the place of one of them."""
+        default = self.limits.level(0)
+        return len(self._queue) >= self.limits.queue_limit and self._queue.none_below(default)
 
     async def submit(self, job: Job) -> Answer:
         """Queue a job and wait for its answer: 503 when the queue is full (a job of a lower level is shed for it

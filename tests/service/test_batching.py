@@ -169,7 +169,7 @@ def test_a_full_queue_sheds_its_newest_lowest_job_for_a_higher_one_and_refuses_a
             await asyncio.sleep(0.02)
             with pytest.raises(ApiError) as equal:  # queue: urgent, old; nothing below level 2 to shed
                 await batcher.submit(prioritized(api, tiny, 5, 2))
-            full = batcher.full()  # not full for admission: a priority-1 request could still shed `old`
+            full = batcher.full()  # full for admission: a default-level request could shed nothing
             release.set()
             results = await asyncio.gather(running, old, new, urgent, return_exceptions=True)
         return equal.value, full, results
@@ -177,7 +177,7 @@ def test_a_full_queue_sheds_its_newest_lowest_job_for_a_higher_one_and_refuses_a
     equal, full, (first, old, new, urgent) = run(scenario, api, limits)
     assert isinstance(new, ApiError) and new.status == 503 and "higher priority" in new.message
     assert not isinstance(old, Exception) and not isinstance(urgent, Exception) and not isinstance(first, Exception)
-    assert equal.status == 503 and "queue_limit" in equal.message and not full
+    assert equal.status == 503 and "queue_limit" in equal.message and full
 
 
 def test_the_queued_gauge_follows_the_queue_and_ends_at_zero(api, tiny, monkeypatch):
@@ -226,3 +226,32 @@ def test_a_batch_holds_one_level_so_a_priority_1_job_runs_alone_before_the_defau
         return [a.engine_batch for a in answers]
 
     assert run(scenario, api, limits) == [1, 1, 3, 3, 3]
+
+
+def test_admission_reads_a_request_only_when_a_default_one_could_shed_a_queued_job(api, tiny, monkeypatch):
+    """A full queue of default-level jobs is refused before the body (as with one level); with default 1 and the
+    queue full of level-2 jobs, a request is still read: it may take the place of one of them."""
+    results = {}
+    for default in (2, 1):
+        limits = BatchLimits(
+            max_batch_size=1,
+            max_queue_delay_s=0.0,
+            queue_limit=2,
+            timeout_s=5.0,
+            priority_levels=2,
+            default_priority=default,
+        )
+
+        async def scenario(batcher):
+            with held_engine(monkeypatch) as (entered, release):
+                first = asyncio.create_task(batcher.submit(prioritized(api, tiny, 1, 0)))
+                assert await asyncio.to_thread(entered.wait, 30)
+                queued = [asyncio.create_task(batcher.submit(prioritized(api, tiny, s, 2))) for s in (2, 3)]
+                await asyncio.sleep(0.05)
+                full = batcher.full()
+                release.set()
+                await asyncio.gather(first, *queued)
+            return full
+
+        results[default] = run(scenario, api, limits)
+    assert results == {2: True, 1: False}

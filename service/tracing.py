@@ -56,7 +56,7 @@ class Tracing:
             yield None
             return
         parent = PROPAGATOR.extract(dict(carrier))
-        attributes = {"plans.model": model, "rpc.system" if protocol == "grpc" else "plans.protocol": protocol}
+        attributes = {"plans.model": model, "plans.protocol": protocol}  # one key for HTTP and gRPC alike
         with self.tracer.start_as_current_span(
             f"{protocol} infer {model}", context=parent, kind=trace.SpanKind.SERVER, attributes=attributes
         ) as span:

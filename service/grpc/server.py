@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import traceback
 import weakref
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -65,18 +66,33 @@ def guarded(authorized: bool, shm: bool = False) -> Callable[[Handler], Handler]
                     self.check_shm_token(context)
                 return await method(self, request, context)
             except ApiError as exc:
-                await context.abort(code_for(exc.status), exc.message)
-            except Disconnected:  # gRPC cancelled the call: it ends so, quietly (another error would be logged)
+                code, details = code_for(exc.status), exc.message
+                released(exc)
+            except Disconnected as exc:  # gRPC cancelled the call: it ends so, quietly (another error would be logged)
+                released(exc)
                 raise asyncio.CancelledError from None
             except Exception as exc:  # a bug, not the client's fault: INTERNAL (gRPC would say UNKNOWN)
                 log.exception("%s failed", method.__name__)
-                await context.abort(grpc.StatusCode.INTERNAL, f"server: {type(exc).__name__}: {exc}")
+                code, details = grpc.StatusCode.INTERNAL, f"server: {type(exc).__name__}: {exc}"
+                released(exc)
             finally:
                 self.drain.inflight -= 1
+            await context.abort(code, details)  # outside the except: the abort's exception carries no context
 
         return call
 
     return wrap
+
+
+def released(exc: BaseException | None) -> None:
+    """Drop the locals of the finished frames `exc` went through: its traceback and the frames form a cycle that
+    only the cyclic collector frees, and a frame's locals are the call's message (the soak kept gigabytes so)."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:  # and of the errors it was raised from or while handling
+        seen.add(id(exc))
+        traceback.clear_frames(exc.__traceback__)
+        exc.__traceback__ = None
+        exc = exc.__cause__ or exc.__context__
 
 
 class Servicer:

@@ -49,12 +49,18 @@ def all_finite(arr: np.ndarray, chunk: int = CHUNK) -> bool:
     """No NaN or Inf in a float array.
 
     +Inf/+NaN are the signed bit patterns >= +Inf's, -Inf/-NaN the unsigned >= -Inf's.
-    Both reductions run chunk by chunk, so that the second reads the chunk from cache, not memory."""
+    Both reductions run chunk by chunk, so that the second reads the chunk from cache, not memory. A tensor at an
+    odd offset of its body (gRPC's and V2's raw bytes, msgpack's bin) is copied chunk by chunk into an aligned
+    scratch first: numpy's reductions over unaligned data skip their vector loops (about 4x slower here)."""
     signed, unsigned = np.dtype(f"<i{arr.dtype.itemsize}"), np.dtype(f"<u{arr.dtype.itemsize}")
     flat = np.ascontiguousarray(arr).reshape(-1)
     pos_inf, neg_inf = np.array(np.inf, flat.dtype).view(signed), np.array(-np.inf, flat.dtype).view(unsigned)
-    as_signed, as_unsigned = flat.view(signed), flat.view(unsigned)
+    scratch = None if flat.flags.aligned else np.empty(min(chunk, flat.size), flat.dtype)
     for start in range(0, flat.size, chunk):
-        if as_signed[start : start + chunk].max() >= pos_inf or as_unsigned[start : start + chunk].max() >= neg_inf:
+        part = flat[start : start + chunk]
+        if scratch is not None:
+            part = scratch[: part.size]
+            np.copyto(part, flat[start : start + chunk])
+        if part.view(signed).max() >= pos_inf or part.view(unsigned).max() >= neg_inf:
             return False
     return True

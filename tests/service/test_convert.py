@@ -62,3 +62,19 @@ def test_all_finite_agrees_with_isfinite_on_any_bits(dtype):
         assert all_finite(arr[:, ::2]) == bool(np.isfinite(arr[:, ::2]).all())  # strided views too
         assert all_finite(arr, chunk=4) == bool(np.isfinite(arr).all())  # a chunk boundary anywhere
     assert all_finite(np.zeros((0, 4), dtype))
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+def test_all_finite_reads_tensors_at_odd_offsets_of_their_body(dtype):
+    # as a raw tensor lies in a gRPC message or a V2 body: a view at any byte offset, a NaN or Inf anywhere in it
+    rng, size = np.random.default_rng(2), 1000
+    for offset in (1, 3):
+        body = bytearray(offset + size * np.dtype(dtype).itemsize)
+        arr = np.frombuffer(memoryview(body)[offset:], dtype)
+        assert not arr.flags.aligned
+        arr[:] = rng.normal(size=size)
+        assert all_finite(arr, chunk=64)
+        for special, at in ((np.nan, 0), (np.inf, 63), (-np.inf, 64), (np.nan, size - 1)):
+            arr[at] = special
+            assert not all_finite(arr, chunk=64), (offset, special, at)
+            arr[at] = 0.0

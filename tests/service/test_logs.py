@@ -170,28 +170,25 @@ def test_text_is_the_default_and_the_ready_line_comes_once_after_every_worker_is
     assert any("INFO plans.access: wote http 200 id=t-1 queue " in line for line in lines)
 
 
-def test_an_unknown_log_format_stops_startup_naming_the_setting(tmp_path):
-    env = os.environ | {"PLANS_LOG_FORMAT": "yaml"}
-    done = subprocess.run(
+def start_with(settings: dict[str, str]) -> subprocess.CompletedProcess:
+    """plans-serve started with these settings on top of the environment, expected to stop at once."""
+    return subprocess.run(
         [sys.executable, "-m", "service.cli", "--port", str(free_port())],
-        env=env,
+        env=os.environ | settings,
         capture_output=True,
         text=True,
         timeout=120,
     )
+
+
+def test_an_unknown_log_format_stops_startup_naming_the_setting(tmp_path):
+    done = start_with({"PLANS_LOG_FORMAT": "yaml"})
     assert done.returncode != 0 and "invalid setting log_format" in done.stderr and "'json'" in done.stderr
 
 
 @pytest.mark.parametrize("log_format", ["text", "json"])
 def test_a_bad_setting_is_refused_in_the_chosen_format(log_format):
-    env = os.environ | {"PLANS_LOG_FORMAT": log_format, "PLANS_QUEUE_LIMIT": "0"}
-    done = subprocess.run(
-        [sys.executable, "-m", "service.cli", "--port", str(free_port())],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    done = start_with({"PLANS_LOG_FORMAT": log_format, "PLANS_QUEUE_LIMIT": "0"})
     assert done.returncode != 0
     (line,) = done.stderr.strip().splitlines()
     message = json.loads(line)["message"] if log_format == "json" else line

@@ -99,9 +99,12 @@ class V1Caller:
 
     def __call__(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         body = self.body(feeds)
-        self.conn.request(
-            "POST", self.path, body=body.data, headers={"Content-Type": body.content_type, "Accept": self.fmt}
-        )
+        headers = {"Content-Type": body.content_type, "Accept": self.fmt}
+        try:
+            self.conn.request("POST", self.path, body=body.data, headers=headers)
+        except (BrokenPipeError, ConnectionResetError):  # idle past the server's keep-alive while the body was built
+            self.conn.close()
+            self.conn.request("POST", self.path, body=body.data, headers=headers)
         r = self.conn.getresponse()
         data = r.read()
         if r.status != 200:

@@ -58,26 +58,27 @@ def guarded(authorized: bool, shm: bool = False) -> Callable[[Handler], Handler]
         async def call(self: Servicer, request: Any, context: grpc.aio.ServicerContext) -> Any:
             self.drain.inflight += 1
             try:
-                if self.drain.draining and method.__name__ != "ServerLive":  # alive while leaving, as over HTTP
-                    raise ApiError(503, "server: draining for shutdown; retry (another replica will answer)")
-                if authorized:
-                    self.check_token(context)
-                if shm:
-                    self.check_shm_token(context)
-                return await method(self, request, context)
-            except ApiError as exc:
-                code, details = code_for(exc.status), exc.message
-                released(exc)
-            except Disconnected as exc:  # gRPC cancelled the call: it ends so, quietly (another error would be logged)
-                released(exc)
-                raise asyncio.CancelledError from None
-            except Exception as exc:  # a bug, not the client's fault: INTERNAL (gRPC would say UNKNOWN)
-                log.exception("%s failed", method.__name__)
-                code, details = grpc.StatusCode.INTERNAL, f"server: {type(exc).__name__}: {exc}"
-                released(exc)
+                try:
+                    if self.drain.draining and method.__name__ != "ServerLive":  # alive while leaving, as over HTTP
+                        raise ApiError(503, "server: draining for shutdown; retry (another replica will answer)")
+                    if authorized:
+                        self.check_token(context)
+                    if shm:
+                        self.check_shm_token(context)
+                    return await method(self, request, context)
+                except ApiError as exc:
+                    code, details = code_for(exc.status), exc.message
+                    released(exc)
+                except Disconnected as exc:  # gRPC cancelled the call: it ends so, quietly (no other error logged)
+                    released(exc)
+                    raise asyncio.CancelledError from None
+                except Exception as exc:  # a bug, not the client's fault: INTERNAL (gRPC would say UNKNOWN)
+                    log.exception("%s failed", method.__name__)
+                    code, details = grpc.StatusCode.INTERNAL, f"server: {type(exc).__name__}: {exc}"
+                    released(exc)
+                await context.abort(code, details)  # outside the except: the abort's exception carries no context
             finally:
                 self.drain.inflight -= 1
-            await context.abort(code, details)  # outside the except: the abort's exception carries no context
 
         return call
 

@@ -59,8 +59,8 @@ def all_finite(arr: np.ndarray, chunk: int = CHUNK) -> bool:
     for start in range(0, flat.size, chunk):
         part = flat[start : start + chunk]
         if scratch is not None:
+            scratch[: part.size] = part
             part = scratch[: part.size]
-            np.copyto(part, flat[start : start + chunk])
         if part.view(signed).max() >= pos_inf or part.view(unsigned).max() >= neg_inf:
             return False
     return True

@@ -39,8 +39,8 @@ class PlanSConfig:
     # scenes. Only wote has a rule source; the fields live here because the residual scorer shares model.rule.
     rule_half_length: float = 2.3  # ego half length, m (the world's EGO_HALF): dilation along x
     rule_half_width: float = 0.95  # ego half width, m: dilation along y, plus each channel's margin
-    rule_margin_dynamic: float = 0.5  # lateral clearance kept from moving agents, m
-    rule_margin_offroad: float = 1.5  # lateral clearance kept from the road's edge, m
+    rule_margin_dynamic: float = 0.0  # lateral clearance kept from moving agents, m
+    rule_margin_offroad: float = 0.25  # lateral clearance kept from the road's edge, m
     rule_margin_static: float = 0.5  # lateral clearance kept from static obstacles, m
     rule_lane_half_width: float = 1.75  # drivability corridor: within this of the route centreline, m
     rule_cell_m: float = 0.25  # the rule dilates on a grid of cells of about this size, then averages to the grid

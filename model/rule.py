@@ -29,11 +29,11 @@ from model.config import PlanSConfig
 NUM_CLASSES = 8
 DYNAMIC_IDS = (5, 6)
 STATIC_IDS = (4,)
-# what the raster shows is not road: background and walkway. Objects and the ego are painted over the road surface
-# they stand on (the world's drivable-area metric ignores them too), and their own channels already charge them;
-# counted as offroad, each box would grow by the ego's footprint into a second, wider obstacle (the ego's own box
-# one around the origin that every slow anchor starts in)
-OFFROAD_IDS = (0, 2)
+# CONTRACT.md: offroad = not {1, 3}, so everything but road and the route centreline, objects and the ego included.
+# Where an object stands on the road its box is then charged twice (its own channel and offroad), and the ego's own
+# box around the origin is an off-road obstacle every anchor starts in; the margins are fitted with that in place
+ROAD_IDS = (1, 3)
+OFFROAD_IDS = tuple(i for i in range(NUM_CLASSES) if i not in ROAD_IDS)  # (0, 2, 4, 5, 6, 7)
 DRIVABLE_IDS = (3,)
 RULE_CLIP = 0.01
 TOUCH_EPS = 1e-9  # boxes that only touch do not overlap, whatever the rounding of reach / cell

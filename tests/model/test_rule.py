@@ -68,7 +68,8 @@ def box_overlaps(mask: np.ndarray, cfg: WoteConfig, half_x: float, half_y: float
 
 def reference_map(semantic: np.ndarray, cfg: WoteConfig) -> np.ndarray:
     """The rule's four channels on the raster's own grid, from box_overlaps of the contract's class masks."""
-    dyn, off, sta, route = (np.isin(semantic, ids) for ids in ((VEHICLE, PED), (BG, WALK), (STATIC,), (CENTER,)))
+    dyn, sta, route = (np.isin(semantic, ids) for ids in ((VEHICLE, PED), (STATIC,), (CENTER,)))
+    off = ~np.isin(semantic, (ROAD, CENTER))  # CONTRACT.md: offroad = not {1, 3}
     hl, hw = cfg.rule_half_length, cfg.rule_half_width
     return np.stack(
         [
@@ -84,7 +85,7 @@ def test_class_masks_follow_the_class_map():
     dyn, off, sta, route = class_masks(_scene())[0]  # (H, W) each
     assert dyn[2, 5] == 1 and dyn[7, 10] == 1 and dyn[12, 9] == 0 and dyn[0, 0] == 0
     assert off[5, 0] == 1 and off[5, 6] == 0 and off[5, 8] == 0  # walkway is off the road; road, centreline on it
-    assert off[2, 5] == 0 and off[12, 9] == 0 and off[0, 7] == 0  # objects and the ego stand on the road
+    assert off[2, 5] == 1 and off[12, 9] == 1 and off[0, 7] == 1  # CONTRACT.md: not {road, centreline}, objects too
     assert sta[12, 9] == 1 and sta[2, 5] == 0
     assert route[:, 8].sum() == 14 and route[:, 7].sum() == 0  # the ego hides two cells of the stripe
 
@@ -126,7 +127,7 @@ def test_the_corridor_is_the_centreline_widened_by_the_lane_half_width(lane_half
     assert corridor[:4].sum() == 0 and corridor[16:].sum() == 0  # widened across the lane, not along it
 
 
-def test_offroad_erodes_the_road_by_the_box_and_objects_do_not():
+def test_offroad_erodes_the_road_by_the_box_and_objects_count_as_off_road():
     s = torch.full((1, 16, 16), WALK, dtype=torch.uint8)
     s[0, 0:12, 3:13] = ROAD  # rows 0..11, columns 3..12
     road = 1.0 - rule_map(s, UNIT)[0, 1]
@@ -135,7 +136,11 @@ def test_offroad_erodes_the_road_by_the_box_and_objects_do_not():
     expected = torch.zeros(16, 16)
     expected[0:10, 4:12] = 1.0
     torch.testing.assert_close(road, expected)
+    # CONTRACT.md's offroad is not {road, centreline}: a vehicle (rows 5-6, columns 6-7) and the ego (rows 0-1,
+    # columns 7-8) standing on the road take their boxes, grown by the same reach, out of it
     s[0, 5:7, 6:8], s[0, 0:2, 7:9] = VEHICLE, EGO
+    expected[3:9, 5:9] = 0.0
+    expected[0:4, 6:10] = 0.0
     torch.testing.assert_close(1.0 - rule_map(s, UNIT)[0, 1], expected)
 
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from service.asgi import ASGIApp, Receive, Scope, Send, header_pairs, read_body, send_error, send_response
 from service.auth import check_bearer
 from service.errors import ApiError, Disconnected
+from service.metadata import check_version
 from service.runtime import Outcome, Runtime, Served
 from service.shm import Hold
 
@@ -68,12 +69,17 @@ class Call:
 Handler = Callable[[Call], Awaitable[Reply]]
 
 
-async def serve(runtime: Runtime, handler: Handler, model: str, scope: Scope, receive: Receive, send: Send) -> None:
-    """The one request pipeline of the inference routes: token, model, handler, metrics, response (none to a
-    client that went away)."""
+async def serve(
+    runtime: Runtime, handler: Handler, model: str, scope: Scope, receive: Receive, send: Send, version: str = ""
+) -> None:
+    """The one request pipeline of the inference routes: token, model and version, handler, metrics, response
+    (none to a client that went away)."""
     headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
     try:
         check_bearer(runtime.settings.api_token, headers.get("authorization"))  # before the metrics count it
+        if version:
+            runtime.served(model)  # an unknown model is named before its version
+            check_version(model, version)
         with runtime.serving(model, "http", headers) as (outcome, hold):
             call = Call(runtime, runtime.served(model), model, headers, hold, outcome, receive)
             reply = await _watched(handler, call)
@@ -129,10 +135,18 @@ class FastPath:
             message = f"{scope['path']}: method {scope['method']} not allowed; inference takes POST"
             await send_error(send, ApiError(405, message, {"Allow": "POST"}))
         else:
-            await serve(self.runtime, handler, scope["path"].split("/")[3], scope, receive, send)
+            parts = scope["path"].split("/")
+            version = parts[5] if len(parts) == 7 else ""
+            await serve(self.runtime, handler, parts[3], scope, receive, send, version)
 
     def _handler(self, scope: Scope) -> Handler | None:
-        parts = scope["path"].split("/")  # "", version, "models", model, action
-        if len(parts) == 5 and parts[0] == "" and parts[2] == "models" and parts[3]:
+        """The handler of `/{protocol}/models/{model}/{action}`, or of V2's `/v2/models/{model}/versions/{v}/infer`
+        (the version is checked in `serve`)."""
+        parts = scope["path"].split("/")  # "", protocol, "models", model, [ "versions", version, ] action
+        if len(parts) < 5 or parts[0] != "" or parts[2] != "models" or not parts[3]:
+            return None
+        if len(parts) == 5:
             return self.routes.get((parts[1], parts[4]))
+        if len(parts) == 7 and parts[1] == "v2" and parts[4] == "versions":
+            return self.routes.get((parts[1], parts[6]))
         return None

@@ -205,8 +205,13 @@ async def infer(model: str) -> Response:
     raise NotImplementedError  # documented only: `service.routes.v2.handle_infer` answers it
 
 
+async def infer_version(model: str, version: str) -> Response:
+    """V2 infer at the served version (Triton's optional version segment); any other version is a 404."""
+    raise NotImplementedError  # documented only: `service.routes.v2.handle_infer` answers it
+
+
 def inference_routes() -> list[APIRoute]:
-    """The fast path's three operations (`service.fastpath`), declared for the document only: never mounted, so
+    """The fast path's operations (`service.fastpath`), declared for the document only: never mounted, so
     their endpoints never run and the fast path's handlers are the one path of each."""
     router = APIRouter()
     png = {200: {"description": "a PNG: a panel per cost channel", "content": {"image/png": {}}}}
@@ -214,6 +219,7 @@ def inference_routes() -> list[APIRoute]:
         ("/v1/models/{model}/predict", predict, "v1", v1_predict_body(V1_BODY), V1_ANSWER),
         ("/v1/models/{model}/render", render, "render", V1_BODY, png),
         ("/v2/models/{model}/infer", infer, "v2", V2_BODY, V2_ANSWER),
+        ("/v2/models/{model}/versions/{version}/infer", infer_version, "v2", V2_BODY, V2_ANSWER),
     )
     for path, endpoint, tag, body, answers in operations:
         router.add_api_route(

@@ -78,6 +78,42 @@ async def model_ready(model: str, runtime: RuntimeDep) -> Response:
     return Response(status_code=200)
 
 
+VERSIONED = "/v2/models/{model}/versions/{version}"  # Triton's optional version segment: only MODEL_VERSION exists
+
+
+def served_version(runtime: RuntimeDep, model: str, version: str) -> None:
+    """404 for an unknown model (named first), then for a version other than the one served."""
+    runtime.served(model)
+    metadata.check_version(model, version)
+
+
+@infer_router.get(VERSIONED + "/stats", responses=errors(401, 404, 503))
+async def version_statistics(model: str, version: str, runtime: RuntimeDep) -> dict[str, object]:
+    """`/v2/models/{model}/stats` at the served version."""
+    served_version(runtime, model, version)
+    return runtime.statistics.models([model])
+
+
+@infer_router.get(VERSIONED, responses=errors(401, 404, 503))
+async def version_metadata(model: str, version: str, runtime: RuntimeDep) -> dict[str, object]:
+    """`/v2/models/{model}` at the served version."""
+    served_version(runtime, model, version)
+    return metadata.model(model, runtime.served(model).api)
+
+
+@infer_router.get(VERSIONED + "/config", responses=errors(401, 404, 503))
+async def version_config(model: str, version: str, runtime: RuntimeDep) -> dict[str, object]:
+    """`/v2/models/{model}/config` at the served version."""
+    served_version(runtime, model, version)
+    return metadata.config(model, runtime.served(model).api)
+
+
+@router.get(VERSIONED + "/ready", responses=errors(404, 503))
+async def version_ready(model: str, version: str, runtime: RuntimeDep) -> Response:
+    served_version(runtime, model, version)
+    return Response(status_code=200)
+
+
 async def handle_infer(call: Call) -> Reply:
     """V2 infer: binary tails are views of the one body buffer; the response is joined once."""
     encoding = call.headers.get("content-encoding", "identity")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import httpx
+import numpy as np
 import pytest
 import tritonclient.grpc as tg
 import tritonclient.grpc.model_config_pb2 as triton_config
@@ -143,3 +144,33 @@ def test_an_unknown_model_or_version_or_no_token_is_refused_naming_it(pair):
     assert httpx.get(f"http://{http}/v2/models/nope/config", headers=headers()).status_code == 404
     assert httpx.get(f"http://{http}/v2/models/wote/config").status_code == 401
     assert grpc_client.get_model_config("wote", "1", headers=headers()).config.name == "wote"  # the served one
+
+
+def test_tritonclient_http_at_the_served_version_gets_what_the_unversioned_routes_give(pair, tiny):
+    """Triton's optional `/versions/{v}` segment (what tritonclient and perf_analyzer send when a version is named):
+    version "1" answers as the unversioned route, any other version is a 404 naming it, an unknown model first."""
+    http, _ = pair
+    client = th.InferenceServerClient(http)
+    arrays = make_inputs(tiny.configs["wote"], batch=1, seed=3)
+    assert client.get_model_config("wote", "1", headers=headers()) == http_config(http, "wote")
+    meta = httpx.get(f"http://{http}/v2/models/wote", headers=headers()).json()
+    assert client.get_model_metadata("wote", "1", headers=headers()) == meta
+    assert client.is_model_ready("wote", "1", headers=headers())
+    before = client.get_inference_statistics("wote", "1", headers=headers())["model_stats"][0]
+    plain = client.infer("wote", tensors(th, arrays), headers=headers()).as_numpy("fused_scores")
+    versioned = client.infer("wote", tensors(th, arrays), "1", headers=headers()).as_numpy("fused_scores")
+    np.testing.assert_array_equal(versioned, plain)
+    after = client.get_inference_statistics("wote", "1", headers=headers())["model_stats"][0]
+    assert after["inference_stats"]["success"]["count"] == before["inference_stats"]["success"]["count"] + 2
+    for call in (
+        lambda: client.get_model_config("wote", "7", headers=headers()),
+        lambda: client.get_inference_statistics("wote", "7", headers=headers()),
+        lambda: client.infer("wote", tensors(th, arrays), "7", headers=headers()),
+    ):
+        status, message = http_failure(call)
+        assert status == "404" and message.startswith("version:") and "'7'" in message, message
+    status, message = http_failure(lambda: client.infer("nope", tensors(th, arrays), "1", headers=headers()))
+    assert status == "404" and "nope" in message
+    assert not client.is_model_ready("wote", "7", headers=headers())
+    unauthorized = httpx.post(f"http://{http}/v2/models/wote/versions/1/infer", content=b"{}")
+    assert unauthorized.status_code == 401

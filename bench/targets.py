@@ -73,6 +73,54 @@ def latency_targets(lat: dict) -> list[dict]:
     return out
 
 
+def best_in_process(rows: list[dict], preset: str, batch: int) -> dict | None:
+    """The fastest in-process ONNX Runtime configuration of the run at this batch (optimisation level, fp16)."""
+    cells = [r for r in rows if r["preset"] == preset and r["batch"] == batch and r["path"].startswith("ort ")]
+    return min((r for r in cells if "median_ms" in r), key=lambda r: r["median_ms"], default=None)
+
+
+def lone_request_targets(lat: dict) -> list[dict]:
+    """Issue 25's B=1 goals: msgpack and shared memory over the best in-process configuration (named), and gRPC's
+    p50 over V2 binary's."""
+    rows, out = lat["rows"], []
+    best = best_in_process(rows, PRESET, 1)
+    for transport, goal in (("msgpack", 3.0), ("shm", 1.5)):
+        r = _cell(rows, preset=PRESET, batch=1, path=f"service {transport}")
+        if best and r:
+            x = r["median_ms"] / best["median_ms"]
+            out.append(
+                {
+                    "target": f"{PRESET} service p50 over {transport}, B=1, / the best in-process configuration",
+                    "measured": x,
+                    "goal": f"<= {goal:g}",
+                    "met": x <= goal,
+                    "detail": f"{r['median_ms']:.2f} ms vs {best['median_ms']:.2f} ms ({best['path']})",
+                    "command": lat["command"],
+                }
+            )
+    grpc, v2 = (_cell(rows, preset=PRESET, batch=1, path=f"service {t}") for t in ("grpc", "v2"))
+    if grpc and v2:
+        x = grpc["median_ms"] / v2["median_ms"]
+        out.append(
+            {
+                "target": f"{PRESET} gRPC p50 / V2 binary p50, B=1",
+                "measured": x,
+                "goal": "<= 1",
+                "met": x <= 1.0,
+                "detail": f"{grpc['median_ms']:.2f} ms vs {v2['median_ms']:.2f} ms",
+                "command": lat["command"],
+            }
+        )
+    return out
+
+
+def cpu_ms(row: dict) -> float | None:
+    """The server's CPU per request of a load row, in ms (rows of older results lack it)."""
+    if "server_cpu_s" not in row or not row.get("requests"):
+        return None
+    return 1e3 * row["server_cpu_s"] / row["requests"]
+
+
 def cpu_per_request(row: dict) -> str:
     """The server's CPU per request of a load row, against issue 13's goal (rows of older results lack it)."""
     if "server_cpu_s" not in row or not row.get("requests"):
@@ -107,6 +155,55 @@ def load_targets(load: dict) -> list[dict]:
     return out
 
 
+def saturated_targets(load: dict) -> list[dict]:
+    """Issue 25's saturated goals for the transport of the load run (16 connections, batching on): throughput over
+    in-process B=16, and the server's CPU per request. `make bench-load` measures msgpack; a shared-memory run
+    is not a wrk load, so its goals are listed as not measured."""
+    goals = {"msgpack": (0.55, 2.2), "shm": (0.8, 1.6)}
+    transport = load.get("transport", "msgpack")
+    r = next((r for r in load["rows"] if r["mode"] == "on" and r["loop"] == "closed" and r["connections"] == 16), None)
+    out = []
+    for name, (ratio_goal, cpu_goal) in goals.items():
+        row = r if name == transport else None
+        ratio, cpu = (row["ratio_to_ort"], cpu_ms(row)) if row else (None, None)
+        for target, measured, goal, unit in (
+            (f"{name} at 16 connections / in-process ORT B=16 throughput", ratio, ratio_goal, ">="),
+            (f"{name} at 16 connections: server CPU ms per request", cpu, cpu_goal, "<="),
+        ):
+            met = None if measured is None else (measured >= goal if unit == ">=" else measured <= goal)
+            out.append(
+                {
+                    "target": target,
+                    "measured": measured,
+                    "goal": f"{unit} {goal:g}",
+                    "met": met,
+                    "detail": "not measured by `make bench-load` (msgpack only)" if measured is None else "",
+                    "command": load["command"],
+                    "unit": "ms" if "CPU" in target else "x",
+                }
+            )
+    return out
+
+
+def grpc_saturated_targets(perf: dict, concurrency: float = 16) -> list[dict]:
+    """gRPC over HTTP V2 saturated, both driven by perf_analyzer (the same C++ client) at `concurrency`."""
+    out = []
+    for r in perf.get("ratios", []):
+        if r["preset"] == PRESET and r["concurrency"] == concurrency:
+            x = r["perf_grpc_over_perf_http"]
+            out.append(
+                {
+                    "target": f"{PRESET} gRPC / HTTP V2 throughput, perf_analyzer, concurrency {concurrency:g}",
+                    "measured": x,
+                    "goal": ">= 1",
+                    "met": x >= 1.0,
+                    "detail": "",
+                    "command": perf["command"],
+                }
+            )
+    return out
+
+
 def peer_targets(peers: dict, connections: int = 16) -> list[dict]:
     """Ours over each peer's throughput at `connections`, with lower p99: same bytes, and our fastest protocol."""
     goals, out = {"litserve": 3.0, "kserve": 10.0, "triton": 2.0}, []
@@ -131,13 +228,14 @@ def peer_targets(peers: dict, connections: int = 16) -> list[dict]:
 
 def write(out: Path, name: str = "README") -> str:
     """out/<name>.md: machine, targets table, the plots and links to every table."""
-    lat, load, peers = _load(out, "latency"), _load(out, "load"), _load(out, "peers")
+    lat, load, peers, perf = (_load(out, n) for n in ("latency", "load", "peers", "perf"))
     rows = [
-        *(latency_targets(lat) if lat else []),
-        *(load_targets(load) if load else []),
+        *(latency_targets(lat) + lone_request_targets(lat) if lat else []),
+        *(load_targets(load) + saturated_targets(load) if load else []),
+        *(grpc_saturated_targets(perf) if perf else []),
         *(peer_targets(peers) if peers else []),
     ]
-    m = next((r["machine"] for r in (lat, load, peers) if r), {})
+    m = next((r["machine"] for r in (lat, load, peers, perf) if r), {})
     lines = [
         "# Benchmark results",
         "",
@@ -151,9 +249,8 @@ def write(out: Path, name: str = "README") -> str:
     ]
     for r in rows:
         met = "-" if r["met"] is None else ("yes" if r["met"] else "**no**")
-        lines.append(
-            f"| {r['target']} | {r['measured']:.2f}x | {r['goal']} | {met} | {r['detail']} | `{r['command']}` |"
-        )
+        measured = "-" if r["measured"] is None else f"{r['measured']:.2f}{r.get('unit', 'x')}"
+        lines.append(f"| {r['target']} | {measured} | {r['goal']} | {met} | {r['detail']} | `{r['command']}` |")
     if (out / "analysis.md").exists():  # the hand-written reading of these figures, kept beside them
         lines += ["", (out / "analysis.md").read_text().strip()]
     for part, title in (("latency", "Latency"), ("load", "Load"), ("peers", "Peers"), ("profile", "Profile")):

@@ -102,3 +102,58 @@ def test_targets_ratios_and_verdicts_match_the_results(tmp_path):
     )  # its p99 is lower than ours
     assert got["ours / kserve throughput at 16 connections (our fastest: msgpack)"] == (12.5, True)
     assert "| ONNX Runtime (all) >= 1.5x faster than torch eager, B=1 | 3.00x |" in targets.write(tmp_path)
+
+
+def test_issue_25_goals_read_the_best_in_process_configuration_and_every_run(tmp_path):
+    """By hand: the best in-process B=1 call is `ort fp16` (1.6 ms, not `ort all`), so msgpack 4.0 ms is 2.5x
+    (<= 3 met) and shm 3.2 ms 2.0x (<= 1.5 missed); gRPC 5.5 / V2 5.0 = 1.1 (missed); msgpack at 16 connections
+    0.6x (met) at 1000 CPU ms over 400 requests = 2.5 ms (missed); shared memory is not a wrk load: listed,
+    not measured; perf_analyzer's gRPC / HTTP at 16: 0.9 (missed)."""
+    rows = [
+        {"preset": "wote", "batch": 1, "path": "ort all", "median_ms": 2.0},
+        {"preset": "wote", "batch": 1, "path": "ort fp16", "median_ms": 1.6},
+        {"preset": "wote", "batch": 4, "path": "ort basic", "median_ms": 1.0},  # another batch: not a B=1 reference
+        {"preset": "wote", "batch": 1, "path": "torch eager", "median_ms": 1.0},  # not ONNX Runtime
+        {"preset": "wote", "batch": 1, "path": "service msgpack", "median_ms": 4.0, "ratio_to_ort": 4.0 / 2.0},
+        {"preset": "wote", "batch": 1, "path": "service shm", "median_ms": 3.2, "ratio_to_ort": 3.2 / 2.0},
+        {"preset": "wote", "batch": 1, "path": "service grpc", "median_ms": 5.5, "ratio_to_ort": 5.5 / 2.0},
+        {"preset": "wote", "batch": 1, "path": "service v2", "median_ms": 5.0, "ratio_to_ort": 5.0 / 2.0},
+    ]
+    lat = {"command": "plans-bench latency", "rows": rows}
+    row16 = {"mode": "on", "loop": "closed", "connections": 16, "ratio_to_ort": 0.6, "server_cpu_s": 1.0}
+    load = {
+        "command": "plans-bench load",
+        "transport": "msgpack",
+        "ort_in_process": {"batch": 16, "samples_per_s": 1000.0},
+        "rows": [row16 | {"requests": 400, "samples_per_s": 600.0, "p99_ms": 40.0}],
+    }
+    perf = {
+        "command": "plans-bench perf",
+        "ratios": [{"preset": "wote", "concurrency": 16.0, "perf_grpc_over_perf_http": 0.9}],
+    }
+    got = {
+        r["target"]: r
+        for r in [
+            *targets.lone_request_targets(lat),
+            *targets.saturated_targets(load),
+            *targets.grpc_saturated_targets(perf),
+        ]
+    }
+
+    def check(target: str, measured: float | None, met: bool | None) -> None:
+        assert (got[target]["measured"], got[target]["met"]) == (pytest.approx(measured) if measured else None, met)
+
+    check("wote service p50 over msgpack, B=1, / the best in-process configuration", 2.5, True)
+    assert "(ort fp16)" in got["wote service p50 over msgpack, B=1, / the best in-process configuration"]["detail"]
+    check("wote service p50 over shm, B=1, / the best in-process configuration", 2.0, False)
+    check("wote gRPC p50 / V2 binary p50, B=1", 1.1, False)
+    check("msgpack at 16 connections / in-process ORT B=16 throughput", 0.6, True)
+    check("msgpack at 16 connections: server CPU ms per request", 2.5, False)
+    check("shm at 16 connections / in-process ORT B=16 throughput", None, None)
+    check("shm at 16 connections: server CPU ms per request", None, None)
+    check("wote gRPC / HTTP V2 throughput, perf_analyzer, concurrency 16", 0.9, False)
+    for name, result in (("latency", lat), ("load", load), ("perf", perf)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(result | {"machine": MACHINE}))
+    table = targets.write(tmp_path)
+    assert "| msgpack at 16 connections: server CPU ms per request | 2.50ms | <= 2.2 | **no** |" in table
+    assert "| shm at 16 connections / in-process ORT B=16 throughput | - | >= 0.8 | - |" in table

@@ -21,8 +21,12 @@ from dataclasses import dataclass
 from service.asgi import ASGIApp, Message, Receive, Scope, Send, send_error
 from service.errors import ApiError
 
-PROBES = re.compile(r"^/v2/health/(live|ready)$|^/v2/models/[^/]+/ready$|^/metrics$")  # never refused or counted
-INFERENCE = re.compile(r"^/v[12]/models/(?P<model>[^/]+)/(predict|render|infer)$")  # routes that queue work
+# never refused or counted (a model's readiness with or without Triton's version segment)
+PROBES = re.compile(r"^/v2/health/(live|ready)$|^/v2/models/[^/]+/(versions/[^/]*/)?ready$|^/metrics$")
+# routes that queue work: v1 predict and render, V2 infer with or without the version segment
+INFERENCE = re.compile(
+    r"^/v1/models/(?P<model>[^/]+)/(predict|render)$|^/v2/models/(?P<v2>[^/]+)/(versions/[^/]*/)?infer$"
+)
 BUDGET_KEY = "plans.budget"  # scope key: the Budget that admitted the request (its unsent answer counts there)
 CLOSE = {"Connection": "close"}  # the rest of a refused or stalled body is never read: the connection goes
 
@@ -96,8 +100,9 @@ class Admission:
 
     def _queue_refusal(self, path: str) -> str | None:
         match = INFERENCE.match(path)
-        if match is not None and self.queue_full(match["model"]):
-            return f"model: the {match['model']} queue is full (PLANS_QUEUE_LIMIT); retry shortly"
+        model = None if match is None else match["model"] or match["v2"]
+        if model is not None and self.queue_full(model):
+            return f"model: the {model} queue is full (PLANS_QUEUE_LIMIT); retry shortly"
         return None
 
 

@@ -120,9 +120,28 @@ def test_asgi_request_limit_and_full_queue_are_503_and_probes_always_pass():
         assert over.status == 503 and b"PLANS_MAX_CONNECTIONS" in over.sent[1]["body"] and probe.status == 200
         app.gate.set()
         await hold
-        queued = Client([b"x"])
-        await mw(http_scope("/v2/models/resworld/infer", 1), queued.receive, queued.send)
-        assert queued.status == 503 and b"PLANS_QUEUE_LIMIT" in queued.sent[1]["body"] and queued.pulled == 0
+        for path in (
+            "/v2/models/resworld/infer",
+            "/v2/models/resworld/versions/1/infer",
+            "/v1/models/resworld/predict",
+        ):
+            queued = Client([b"x"])
+            await mw(http_scope(path, 1), queued.receive, queued.send)
+            assert queued.status == 503 and b"PLANS_QUEUE_LIMIT" in queued.sent[1]["body"] and queued.pulled == 0, path
+        for path in ("/v2/models/wote/versions/1/infer", "/v1/models/resworld/versions/1/predict"):
+            other = Client([b"x"])  # another model's queue, or no such route (FastAPI's 404): not shed here
+            await mw(http_scope(path, 1), other.receive, other.send)
+            assert other.status == 200, path
+        app.gate.clear()
+        held_again = Client([b"x"])
+        hold = asyncio.create_task(mw(http_scope("/hold", 1), held_again.receive, held_again.send))
+        await asyncio.sleep(0)
+        refused, versioned_probe = Client([b""]), Client([b""])  # the request limit is reached again
+        await mw(http_scope("/v2/models/wote/versions/1/config", 0), refused.receive, refused.send)
+        await mw(http_scope("/v2/models/wote/versions/1/ready", 0), versioned_probe.receive, versioned_probe.send)
+        assert refused.status == 503 and versioned_probe.status == 200
+        app.gate.set()
+        await hold
 
     asyncio.run(main())
 

@@ -155,30 +155,47 @@ def load_targets(load: dict) -> list[dict]:
     return out
 
 
-def saturated_targets(load: dict) -> list[dict]:
-    """Issue 25's saturated goals for the transport of the load run (16 connections, batching on): throughput over
-    in-process B=16, and the server's CPU per request. `make bench-load` measures msgpack; a shared-memory run
-    is not a wrk load, so its goals are listed as not measured."""
-    goals = {"msgpack": (0.55, 2.2), "shm": (0.8, 1.6)}
-    transport = load.get("transport", "msgpack")
-    r = next((r for r in load["rows"] if r["mode"] == "on" and r["loop"] == "closed" and r["connections"] == 16), None)
+def perf_shm(perf: dict) -> tuple[float, float | None, str] | None:
+    """perf_analyzer's HTTP with system shared memory at concurrency 16: (throughput over its run's in-process B=16,
+    server CPU ms per request, command); None for a run without them (older results lack the reference)."""
+    key = (PRESET, "perf_analyzer", "http-shm", 16)
+    row = next((r for r in perf["rows"] if (r["preset"], r["client"], r["transport"], r["concurrency"]) == key), {})
+    ratios = [x for x in perf.get("ratios", []) if (x["preset"], x["concurrency"]) == (PRESET, 16)]
+    ratio = ratios[0].get("perf_http_shm_over_ort") if ratios else None
+    return None if ratio is None else (ratio, row.get("server_cpu_ms"), perf["command"])
+
+
+def saturated_targets(load: dict | None, perf: dict | None) -> list[dict]:
+    """Issue 25's saturated goals at 16 concurrent requests, batching on: throughput over in-process B=16 and the
+    server's CPU per request. msgpack from `bench-load` (wrk); shared memory from `bench-perf` (perf_analyzer's
+    `http-shm`, with its own in-process reference), since wrk cannot send it. A run that lacks one: not measured."""
+    measured: dict[str, tuple[float | None, float | None, str]] = {}
+    if load is not None and load.get("transport", "msgpack") == "msgpack":
+        r = next(
+            (r for r in load["rows"] if r["mode"] == "on" and r["loop"] == "closed" and r["connections"] == 16), None
+        )
+        if r is not None:
+            measured["msgpack"] = (r["ratio_to_ort"], cpu_ms(r), load["command"])
+    shm = perf_shm(perf) if perf is not None else None
+    if shm is not None:
+        measured["shm"] = shm
     out = []
-    for name, (ratio_goal, cpu_goal) in goals.items():
-        row = r if name == transport else None
-        ratio, cpu = (row["ratio_to_ort"], cpu_ms(row)) if row else (None, None)
-        for target, measured, goal, unit in (
+    for name, (ratio_goal, cpu_goal) in {"msgpack": (0.55, 2.2), "shm": (0.8, 1.6)}.items():
+        ratio, cpu, command = measured.get(
+            name, (None, None, "make bench-load" if name == "msgpack" else "make bench-perf")
+        )
+        for target, value, goal, unit in (
             (f"{name} at 16 connections / in-process ORT B=16 throughput", ratio, ratio_goal, ">="),
             (f"{name} at 16 connections: server CPU ms per request", cpu, cpu_goal, "<="),
         ):
-            met = None if measured is None else (measured >= goal if unit == ">=" else measured <= goal)
             out.append(
                 {
                     "target": target,
-                    "measured": measured,
+                    "measured": value,
                     "goal": f"{unit} {goal:g}",
-                    "met": met,
-                    "detail": "not measured by `make bench-load` (msgpack only)" if measured is None else "",
-                    "command": load["command"],
+                    "met": None if value is None else (value >= goal if unit == ">=" else value <= goal),
+                    "detail": "not measured by the latest run" if value is None else "",
+                    "command": command,
                     "unit": "ms" if "CPU" in target else "x",
                 }
             )
@@ -231,7 +248,8 @@ def write(out: Path, name: str = "README") -> str:
     lat, load, peers, perf = (_load(out, n) for n in ("latency", "load", "peers", "perf"))
     rows = [
         *(latency_targets(lat) + lone_request_targets(lat) if lat else []),
-        *(load_targets(load) + saturated_targets(load) if load else []),
+        *(load_targets(load) if load else []),
+        *saturated_targets(load, perf),
         *(grpc_saturated_targets(perf) if perf else []),
         *(peer_targets(peers) if peers else []),
     ]

@@ -107,3 +107,22 @@ def test_perf_analyzer_exits_0_over_every_transport_and_every_request_is_answere
             assert result["returncode"] == 0, (transport, result["output"])
             assert result["infer_per_s"] > 0 and after[0] > before[0], transport
             assert after[1] == before[1], (transport, "some request was refused")
+
+
+def test_ratios_put_shared_memory_over_its_in_process_reference_and_cpu_over_answered_requests():
+    """By hand: perf_analyzer's http-shm at 300 req/s over in-process 400 samples/s is 0.75; gRPC 150 over HTTP
+    200 is 0.75, HTTP over wrk 250 is 0.8; 3 CPU seconds over 1500 answered requests are 2 ms each, none answered
+    is no figure; a preset without an in-process reference gets no shared-memory ratio."""
+    from bench import perf
+
+    measured = (("wrk", "http", 250.0), ("perf_analyzer", "http", 200.0), ("perf_analyzer", "grpc", 150.0))
+    measured += (("perf_analyzer", "http-shm", 300.0),)
+    rows = [
+        {"preset": "wote", "concurrency": 16.0, "client": c, "transport": t, "infer_per_s": x} for c, t, x in measured
+    ]
+    got = perf.ratios(rows, {"wote": {"batch": 16, "samples_per_s": 400.0}})[0]
+    assert got["perf_http_shm_over_ort"] == pytest.approx(0.75)
+    assert got["perf_grpc_over_perf_http"] == pytest.approx(0.75) and got["perf_http_over_wrk"] == pytest.approx(0.8)
+    assert perf.ratios(rows)[0]["perf_http_shm_over_ort"] is None
+    assert perf.per_request(3.0, 1500) == {"server_cpu_s": 3.0, "requests": 1500, "server_cpu_ms": pytest.approx(2.0)}
+    assert perf.per_request(3.0, 0)["server_cpu_ms"] is None

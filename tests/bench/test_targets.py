@@ -107,8 +107,9 @@ def test_targets_ratios_and_verdicts_match_the_results(tmp_path):
 def test_issue_25_goals_read_the_best_in_process_configuration_and_every_run(tmp_path):
     """By hand: the best in-process B=1 call is `ort fp16` (1.6 ms, not `ort all`), so msgpack 4.0 ms is 2.5x
     (<= 3 met) and shm 3.2 ms 2.0x (<= 1.5 missed); gRPC 5.5 / V2 5.0 = 1.1 (missed); msgpack at 16 connections
-    0.6x (met) at 1000 CPU ms over 400 requests = 2.5 ms (missed); shared memory is not a wrk load: listed,
-    not measured; perf_analyzer's gRPC / HTTP at 16: 0.9 (missed)."""
+    0.6x (met) at 1000 CPU ms over 400 requests = 2.5 ms (missed); shared memory from perf_analyzer's http-shm
+    at 16: 0.7x its in-process reference (missed) at 1.5 ms a request (met); gRPC / HTTP at 16: 0.9 (missed). A
+    perf run without the in-process reference (older results) leaves shared memory not measured."""
     rows = [
         {"preset": "wote", "batch": 1, "path": "ort all", "median_ms": 2.0},
         {"preset": "wote", "batch": 1, "path": "ort fp16", "median_ms": 1.6},
@@ -127,15 +128,14 @@ def test_issue_25_goals_read_the_best_in_process_configuration_and_every_run(tmp
         "ort_in_process": {"batch": 16, "samples_per_s": 1000.0},
         "rows": [row16 | {"requests": 400, "samples_per_s": 600.0, "p99_ms": 40.0}],
     }
-    perf = {
-        "command": "plans-bench perf",
-        "ratios": [{"preset": "wote", "concurrency": 16.0, "perf_grpc_over_perf_http": 0.9}],
-    }
+    shm_row = {"preset": "wote", "client": "perf_analyzer", "transport": "http-shm", "concurrency": 16.0}
+    ratio16 = {"preset": "wote", "concurrency": 16.0, "perf_grpc_over_perf_http": 0.9, "perf_http_shm_over_ort": 0.7}
+    perf = {"command": "plans-bench perf", "rows": [shm_row | {"server_cpu_ms": 1.5}], "ratios": [ratio16]}
     got = {
         r["target"]: r
         for r in [
             *targets.lone_request_targets(lat),
-            *targets.saturated_targets(load),
+            *targets.saturated_targets(load, perf),
             *targets.grpc_saturated_targets(perf),
         ]
     }
@@ -149,11 +149,15 @@ def test_issue_25_goals_read_the_best_in_process_configuration_and_every_run(tmp
     check("wote gRPC p50 / V2 binary p50, B=1", 1.1, False)
     check("msgpack at 16 connections / in-process ORT B=16 throughput", 0.6, True)
     check("msgpack at 16 connections: server CPU ms per request", 2.5, False)
-    check("shm at 16 connections / in-process ORT B=16 throughput", None, None)
-    check("shm at 16 connections: server CPU ms per request", None, None)
+    check("shm at 16 connections / in-process ORT B=16 throughput", 0.7, False)
+    check("shm at 16 connections: server CPU ms per request", 1.5, True)
+    old_perf = perf | {"ratios": [{k: v for k, v in ratio16.items() if k != "perf_http_shm_over_ort"}]}
+    unmeasured = {r["target"]: r for r in targets.saturated_targets(None, old_perf)}
+    assert unmeasured["shm at 16 connections / in-process ORT B=16 throughput"]["measured"] is None
+    assert unmeasured["msgpack at 16 connections: server CPU ms per request"]["met"] is None
     check("wote gRPC / HTTP V2 throughput, perf_analyzer, concurrency 16", 0.9, False)
     for name, result in (("latency", lat), ("load", load), ("perf", perf)):
         (tmp_path / f"{name}.json").write_text(json.dumps(result | {"machine": MACHINE}))
     table = targets.write(tmp_path)
     assert "| msgpack at 16 connections: server CPU ms per request | 2.50ms | <= 2.2 | **no** |" in table
-    assert "| shm at 16 connections / in-process ORT B=16 throughput | - | >= 0.8 | - |" in table
+    assert "| shm at 16 connections / in-process ORT B=16 throughput | 0.70x | >= 0.8 | **no** |" in table

@@ -26,6 +26,7 @@ PUBLIC = {  # routes that answer without the token: health, server metadata and 
     "GET /v2/health/live",
     "GET /v2/health/ready",
     "GET /v2/models/{model}/ready",
+    "GET /v2/models/{model}/versions/{version}/ready",
     "GET /metrics",
     "GET /v1/stats",
     "GET /v1/models",
@@ -49,7 +50,7 @@ def routes(client: TestClient) -> list[tuple[str, str]]:
 def test_every_route_but_the_public_ones_needs_the_token(locked):
     guarded = []
     for method, path in routes(locked):
-        url = path.replace("{model}", "wote").replace("{name}", "r")
+        url = path.replace("{model}", "wote").replace("{name}", "r").replace("{version}", "1")
         r = locked.request(method, url, content=b"{}", headers={"Content-Type": "application/json"})
         if f"{method} {path}" in PUBLIC:
             assert r.status_code != 401, (method, path)
@@ -57,6 +58,7 @@ def test_every_route_but_the_public_ones_needs_the_token(locked):
             assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (method, path, r.status_code)
             guarded.append(path)
     assert "/v1/models/{model}/predict" in guarded and "/v2/models/{model}/infer" in guarded
+    assert "/v2/models/{model}/versions/{version}/infer" in guarded
 
 
 def test_token_is_compared_in_constant_time(locked, monkeypatch):

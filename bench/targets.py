@@ -123,9 +123,8 @@ def cpu_ms(row: dict) -> float | None:
 
 def cpu_per_request(row: dict) -> str:
     """The server's CPU per request of a load row, against issue 13's goal (rows of older results lack it)."""
-    if "server_cpu_s" not in row or not row.get("requests"):
-        return ""
-    return f", server CPU {1e3 * row['server_cpu_s'] / row['requests']:.1f} ms/request (goal <= 3)"
+    ms = cpu_ms(row)
+    return "" if ms is None else f", server CPU {ms:.1f} ms/request (goal <= 3)"
 
 
 def load_targets(load: dict) -> list[dict]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import time
 from collections.abc import Iterator, Mapping
@@ -89,6 +90,11 @@ class Runtime:
             batcher = Batcher(api, limits, observe, gauge, self.alone if self.settings.inline_alone else None)
             batcher.start()
             self.models[name] = Served(api, batcher)
+        # what startup built (modules, graphs, sessions) lives as long as the process: frozen out of the collector's
+        # reach, a full collection walks only what requests allocated since. Before, each one walked it all and held
+        # the event loop 60-110 ms on a slow 2-core machine (seen as loop stalls under a burst of connections)
+        gc.collect()
+        gc.freeze()
         self.ready = True
         s = self.settings
         log.info(

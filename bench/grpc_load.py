@@ -48,9 +48,9 @@ def request_message(model: str, feeds: dict[str, np.ndarray], outputs: list[str]
 class GrpcCaller:
     """tritonclient.grpc, raw tensor contents both ways: the gRPC twin of bench.wire.V2Caller."""
 
-    def __init__(self, target: str, model: str, outputs: list[str]) -> None:
+    def __init__(self, target: str, model: str, outputs: list[str], timeout_s: float = TIMEOUT_S) -> None:
         self.client = tg.InferenceServerClient(target, channel_args=UNLIMITED)
-        self.model, self.outputs = model, outputs
+        self.model, self.outputs, self.timeout_s = model, outputs, timeout_s
         self.last_timing: dict[str, float] = {}
 
     def __call__(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -65,7 +65,7 @@ class GrpcCaller:
             tensors,
             outputs=[tg.InferRequestedOutput(n) for n in self.outputs],
             parameters=params,
-            client_timeout=TIMEOUT_S,
+            client_timeout=self.timeout_s,
         )
         timing = result.get_response().parameters
         self.last_timing = {k.removesuffix("_ms"): v.double_param for k, v in timing.items()}

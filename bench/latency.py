@@ -18,6 +18,9 @@ from bench.timing import Budget, summarize, time_calls
 from service.engine import OPT_LEVELS, Engine
 
 BASELINE = "ort all"
+# a per-call latency has no deadline of its own: as long as the HTTP callers wait (bench.wire), not the 10 s of a load
+# run (resworld at B=16 over gRPC took 8.8-9.2 s a call on this machine, and past 10 s the whole run failed)
+CALL_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -142,7 +145,7 @@ def through_service(bm: graphs.BenchModel, opts: Options, flops: float, log_dir:
                     )
                     continue
                 call = (
-                    grpc_load.GrpcCaller(grpc_load.address(srv), bm.cfg.name, outputs)
+                    grpc_load.GrpcCaller(grpc_load.address(srv), bm.cfg.name, outputs, CALL_TIMEOUT_S)
                     if transport == "grpc"
                     else wire.TRANSPORTS[transport](srv.url, bm.cfg.name, outputs)
                 )

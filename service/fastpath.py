@@ -128,25 +128,27 @@ class FastPath:
         self.app, self.runtime, self.routes = app, runtime, routes  # routes: (version, action) -> handler
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        handler = self._handler(scope) if scope["type"] == "http" else None
-        if handler is None:
+        match = self._match(scope["path"]) if scope["type"] == "http" else None
+        if match is None:
             await self.app(scope, receive, send)
         elif scope["method"] != "POST":
             message = f"{scope['path']}: method {scope['method']} not allowed; inference takes POST"
             await send_error(send, ApiError(405, message, {"Allow": "POST"}))
         else:
-            parts = scope["path"].split("/")
-            version = parts[5] if len(parts) == 7 else ""
-            await serve(self.runtime, handler, parts[3], scope, receive, send, version)
+            handler, model, version = match
+            await serve(self.runtime, handler, model, scope, receive, send, version)
 
-    def _handler(self, scope: Scope) -> Handler | None:
-        """The handler of `/{protocol}/models/{model}/{action}`, or of V2's `/v2/models/{model}/versions/{v}/infer`
-        (the version is checked in `serve`)."""
-        parts = scope["path"].split("/")  # "", protocol, "models", model, [ "versions", version, ] action
+    def _match(self, path: str) -> tuple[Handler, str, str] | None:
+        """(handler, model, version) of `/{protocol}/models/{model}/{action}` (version "") or of V2's
+        `/v2/models/{model}/versions/{version}/infer` (the version is checked in `serve`)."""
+        parts = path.split("/")  # "", protocol, "models", model, [ "versions", version, ] action
         if len(parts) < 5 or parts[0] != "" or parts[2] != "models" or not parts[3]:
             return None
         if len(parts) == 5:
-            return self.routes.get((parts[1], parts[4]))
-        if len(parts) == 7 and parts[1] == "v2" and parts[4] == "versions":
-            return self.routes.get((parts[1], parts[6]))
-        return None
+            version = ""
+        elif len(parts) == 7 and parts[1] == "v2" and parts[4] == "versions":
+            version = parts[5]
+        else:
+            return None
+        handler = self.routes.get((parts[1], parts[-1]))
+        return None if handler is None else (handler, parts[3], version)

@@ -91,27 +91,27 @@ def served_version(runtime: RuntimeDep, model: str, version: str) -> None:
 async def version_statistics(model: str, version: str, runtime: RuntimeDep) -> dict[str, object]:
     """`/v2/models/{model}/stats` at the served version."""
     served_version(runtime, model, version)
-    return runtime.statistics.models([model])
+    return await model_statistics(model, runtime)
 
 
 @infer_router.get(VERSIONED, responses=errors(401, 404, 503))
 async def version_metadata(model: str, version: str, runtime: RuntimeDep) -> dict[str, object]:
     """`/v2/models/{model}` at the served version."""
     served_version(runtime, model, version)
-    return metadata.model(model, runtime.served(model).api)
+    return await model_metadata(model, runtime)
 
 
 @infer_router.get(VERSIONED + "/config", responses=errors(401, 404, 503))
 async def version_config(model: str, version: str, runtime: RuntimeDep) -> dict[str, object]:
     """`/v2/models/{model}/config` at the served version."""
     served_version(runtime, model, version)
-    return metadata.config(model, runtime.served(model).api)
+    return await model_config(model, runtime)
 
 
 @router.get(VERSIONED + "/ready", responses=errors(404, 503))
 async def version_ready(model: str, version: str, runtime: RuntimeDep) -> Response:
     served_version(runtime, model, version)
-    return Response(status_code=200)
+    return await model_ready(model, runtime)
 
 
 async def handle_infer(call: Call) -> Reply:
